@@ -1,0 +1,511 @@
+"""Typed, frozen configuration with strict YAML loading.
+
+Every config section is a frozen dataclass (hashable, so a whole :class:`Config` can be a static
+argument of ``jax.jit``). :func:`load_config` walks the dataclass tree and raises one
+:class:`ConfigError` naming the dotted path and the offending value for
+
+* an unknown key,
+* a wrong type (``"0.5"`` where a number is expected, a list of the wrong length, ...),
+* a missing required value,
+* an out-of-range number (``fx <= 0``, a negative radius, ``horizon < 1``) or ``min > max``.
+
+Range rules live in field metadata (``gt``, ``ge``, ``le``, ``lt``, ``length``, ``choices``) and
+cross-field rules in each section's ``_check`` method, so the rule sits next to the field it guards.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A config value is unknown, missing, of the wrong type or out of range.
+
+    ``path`` is the dotted path of the offending entry (``controller.horizon``), ``value`` the
+    value found there.
+    """
+
+    def __init__(self, path: str, value: Any, reason: str):
+        self.path = path
+        self.value = value
+        self.reason = reason
+        super().__init__(f"{path}: {reason} (got {value!r})")
+
+
+def _f(default: Any = dataclasses.MISSING, **rules: Any) -> Any:
+    """A dataclass field with validation rules in its metadata."""
+    if isinstance(default, (list, dict)):
+        raise TypeError("use tuples for defaults")
+    return field(default=default, metadata=rules)
+
+
+# --------------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole intrinsics (eq. 3) and the image box used for visibility and FOV rows (eq. 40)."""
+
+    fx: float = _f(gt=0.0)
+    fy: float = _f(gt=0.0)
+    cx: float = _f(ge=0.0)
+    cy: float = _f(ge=0.0)
+    width: int = _f(gt=0)
+    height: int = _f(gt=0)
+    border_px: float = _f(20.0, ge=0.0)  # FOV box margin: s_min = border, s_max = size - border
+    min_depth: float = _f(0.05, gt=0.0)  # a point closer than this (or behind) is not visible
+    interaction: str = _f("current", choices=("current", "desired", "mean"))
+
+    def _check(self, path: str) -> None:
+        if self.cx > self.width:
+            raise ConfigError(f"{path}.cx", self.cx, f"principal point outside image width {self.width}")
+        if self.cy > self.height:
+            raise ConfigError(f"{path}.cy", self.cy, f"principal point outside image height {self.height}")
+        if 2 * self.border_px >= min(self.width, self.height):
+            raise ConfigError(f"{path}.border_px", self.border_px, "border leaves no image inside")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Base + pan-tilt geometry (frames in docs/conventions.md) and limits (eq. 1, 2, 8).
+
+    Offsets: ``pan_offset`` is the pan-axis origin in the base frame b (x forward, y left, z up,
+    origin on the ground under the base centre); ``tilt_offset`` the tilt-axis origin in the pan
+    frame p; ``camera_offset`` the optical centre in the tilt frame t.
+    """
+
+    radius: float = _f(gt=0.0)  # r_rob (eq. 9)
+    safety_buffer: float = _f(ge=0.0)  # rho_s, r_f = r_rob + rho_s
+    pan_offset: tuple[float, float, float] = _f(length=3)
+    tilt_offset: tuple[float, float, float] = _f((0.0, 0.0, 0.0), length=3)
+    camera_offset: tuple[float, float, float] = _f((0.0, 0.0, 0.0), length=3)
+    v_min: float = _f(-0.2)
+    v_max: float = _f(0.8)
+    omega_max: float = _f(1.0, gt=0.0)
+    pan_rate_max: float = _f(1.5, gt=0.0)
+    tilt_rate_max: float = _f(1.5, gt=0.0)
+    pan_min: float = _f(-2.6)
+    pan_max: float = _f(2.6)
+    tilt_min: float = _f(-1.2)
+    tilt_max: float = _f(0.8)
+    # rate limits: largest change of each input per second (|u_k - u_{k-1}| <= accel_max * dt)
+    accel_max: tuple[float, float, float, float] = _f((1.5, 3.0, 6.0, 6.0), length=4, gt=0.0)
+
+    @property
+    def safety_radius(self) -> float:
+        return self.radius + self.safety_buffer
+
+    def _check(self, path: str) -> None:
+        for lo, hi in (("v_min", "v_max"), ("pan_min", "pan_max"), ("tilt_min", "tilt_max")):
+            if getattr(self, lo) > getattr(self, hi):
+                raise ConfigError(f"{path}.{lo}", getattr(self, lo), f"{lo} > {hi} = {getattr(self, hi)}")
+        if not (self.tilt_min > -math.pi / 2 and self.tilt_max < math.pi / 2):
+            raise ConfigError(f"{path}.tilt_min", (self.tilt_min, self.tilt_max), "tilt range must lie in (-pi/2, pi/2)")
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """2D forward lidar in the base plane (eq. 9-10)."""
+
+    fov_deg: float = _f(180.0, gt=0.0, le=360.0)
+    num_beams: int = _f(181, ge=1)
+    max_range: float = _f(8.0, gt=0.0)
+    range_noise_std: float = _f(0.0, ge=0.0)
+    offset_x: float = _f(0.0)  # lidar origin on the base x axis (m)
+    corridor_half_width: float = _f(0.45, gt=0.0)  # rho_v: the forward corridor is 2 rho_v wide
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    """One convex obstacle piece. Non-convex obstacles are unions of pieces.
+
+    kind ``circle``: ``center`` and ``radius``. kind ``box``: ``center``, ``size`` (length, width) and
+    ``yaw`` (rad). kind ``polygon``: ``vertices`` of a convex polygon (counter-clockwise or not).
+    """
+
+    kind: str = _f(choices=("circle", "box", "polygon"))
+    center: tuple[float, float] = _f((0.0, 0.0), length=2)
+    radius: float = _f(0.0, ge=0.0)
+    size: tuple[float, float] = _f((0.0, 0.0), length=2, ge=0.0)
+    yaw: float = _f(0.0)
+    vertices: tuple[tuple[float, float], ...] = _f(())
+
+    def _check(self, path: str) -> None:
+        if self.kind == "circle" and self.radius <= 0:
+            raise ConfigError(f"{path}.radius", self.radius, "a circle needs radius > 0")
+        if self.kind == "box" and min(self.size) <= 0:
+            raise ConfigError(f"{path}.size", self.size, "a box needs positive length and width")
+        if self.kind == "polygon":
+            if len(self.vertices) < 3:
+                raise ConfigError(f"{path}.vertices", self.vertices, "a polygon needs >= 3 vertices")
+            for i, v in enumerate(self.vertices):
+                if len(v) != 2:
+                    raise ConfigError(f"{path}.vertices[{i}]", v, "a vertex is [x, y]")
+            if not _is_convex(self.vertices):
+                raise ConfigError(f"{path}.vertices", self.vertices, "polygon must be convex (split a non-convex one into pieces)")
+
+
+def _is_convex(vertices: tuple[tuple[float, float], ...]) -> bool:
+    n = len(vertices)
+    signs = set()
+    for i in range(n):
+        (x0, y0), (x1, y1), (x2, y2) = vertices[i], vertices[(i + 1) % n], vertices[(i + 2) % n]
+        cross = (x1 - x0) * (y2 - y1) - (y1 - y0) * (x2 - x1)
+        if abs(cross) > 1e-12:
+            signs.add(cross > 0)
+    return len(signs) == 1
+
+
+@dataclass(frozen=True)
+class TargetMotionConfig:
+    """Target motion: offset(t) = velocity * t + piecewise-linear waypoints (held after the last)."""
+
+    velocity: tuple[float, float, float] = _f((0.0, 0.0, 0.0), length=3)
+    waypoint_times: tuple[float, ...] = _f(())
+    waypoint_offsets: tuple[tuple[float, float, float], ...] = _f(())
+
+    def _check(self, path: str) -> None:
+        if len(self.waypoint_times) != len(self.waypoint_offsets):
+            raise ConfigError(f"{path}.waypoint_times", self.waypoint_times, "needs one time per waypoint offset")
+        for i, w in enumerate(self.waypoint_offsets):
+            if len(w) != 3:
+                raise ConfigError(f"{path}.waypoint_offsets[{i}]", w, "an offset is [x, y, z]")
+        if any(b <= a for a, b in zip(self.waypoint_times, self.waypoint_times[1:])):
+            raise ConfigError(f"{path}.waypoint_times", self.waypoint_times, "times must increase strictly")
+
+
+@dataclass(frozen=True)
+class RandomSceneConfig:
+    """Randomized scene generation for sweeps (used by ``scene.sample_scene``)."""
+
+    num_obstacles_min: int = _f(2, ge=0)
+    num_obstacles_max: int = _f(5, ge=0)
+    box_fraction: float = _f(0.5, ge=0.0, le=1.0)  # share of obstacles that are boxes (rest circles)
+    radius_min: float = _f(0.2, gt=0.0)
+    radius_max: float = _f(0.5, gt=0.0)
+    box_side_min: float = _f(0.3, gt=0.0)
+    box_side_max: float = _f(1.2, gt=0.0)
+    lateral_spread: float = _f(1.2, ge=0.0)  # obstacle centres within +-spread of the start-goal line
+    along_min: float = _f(0.25, ge=0.0, le=1.0)  # obstacles between these fractions of start->goal
+    along_max: float = _f(0.75, ge=0.0, le=1.0)
+    start_clearance: float = _f(0.3, ge=0.0)  # extra free radius around start and goal
+    start_xy_jitter: float = _f(0.5, ge=0.0)
+    start_heading_jitter: float = _f(0.4, ge=0.0)
+    target_xy_jitter: float = _f(1.0, ge=0.0)
+    target_yaw_jitter: float = _f(0.3, ge=0.0)
+    pointing_jitter: float = _f(0.05, ge=0.0)  # rad of noise on the initial gimbal pointing
+    candidates: int = _f(8, ge=1)  # start poses drawn per scene; the first usable one is kept
+
+    def _check(self, path: str) -> None:
+        for lo, hi in (
+            ("num_obstacles_min", "num_obstacles_max"),
+            ("radius_min", "radius_max"),
+            ("box_side_min", "box_side_max"),
+            ("along_min", "along_max"),
+        ):
+            if getattr(self, lo) > getattr(self, hi):
+                raise ConfigError(f"{path}.{lo}", getattr(self, lo), f"{lo} > {hi} = {getattr(self, hi)}")
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """The scene: target points (eq. 48), goal state giving s*, start state, obstacles."""
+
+    target_points: tuple[tuple[float, ...], ...] = _f()  # 3 rows x 4 columns, world frame (eq. 48)
+    start_state: tuple[float, float, float, float, float] = _f(length=5)  # [x, y, theta, psi, phi]
+    desired_state: tuple[float, float, float, float, float] = _f(length=5)  # s* = project(target | this state)
+    point_gimbal_at_target: bool = True  # start/desired pan-tilt replaced by the angles that point at the centroid
+    max_obstacles: int = _f(8, ge=1)  # static padding: circles and polygons each up to this count
+    max_vertices: int = _f(8, ge=3)  # static padding of polygon vertices
+    obstacles: tuple[ObstacleConfig, ...] = _f(())
+    motion: TargetMotionConfig = TargetMotionConfig()
+    random: RandomSceneConfig = RandomSceneConfig()
+
+    def _check(self, path: str) -> None:
+        pts = self.target_points
+        if len(pts) != 3 or any(len(r) != 4 for r in pts):
+            raise ConfigError(f"{path}.target_points", pts, "must be 3 rows (x, y, z) of 4 points")
+        if self.random.num_obstacles_max > self.max_obstacles:
+            raise ConfigError(f"{path}.random.num_obstacles_max", self.random.num_obstacles_max, f"exceeds max_obstacles = {self.max_obstacles}")
+        kinds = [o.kind for o in self.obstacles]
+        for kind in ("circle", "polygon"):
+            count = sum(1 for k in kinds if (k == "circle") == (kind == "circle"))
+            if count > self.max_obstacles:
+                raise ConfigError(f"{path}.obstacles", len(self.obstacles), f"more {kind} pieces than max_obstacles = {self.max_obstacles}")
+        for i, o in enumerate(self.obstacles):
+            if o.kind == "polygon" and len(o.vertices) > self.max_vertices:
+                raise ConfigError(f"{path}.obstacles[{i}].vertices", len(o.vertices), f"more than max_vertices = {self.max_vertices}")
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """Online Broyden-type depth estimate (paper A section II.A); see ``depth.py``."""
+
+    z_init: float = _f(2.0, gt=0.0)
+    z_min: float = _f(0.1, gt=0.0)
+    z_max: float = _f(20.0, gt=0.0)
+    gain: float = _f(0.5, gt=0.0, le=1.0)
+    min_excitation: float = _f(1e-3, ge=0.0)  # pixels of translational flow below which no update
+
+    def _check(self, path: str) -> None:
+        if self.z_min > self.z_max:
+            raise ConfigError(f"{path}.z_min", self.z_min, f"z_min > z_max = {self.z_max}")
+        if not self.z_min <= self.z_init <= self.z_max:
+            raise ConfigError(f"{path}.z_init", self.z_init, f"must lie in [z_min, z_max] = [{self.z_min}, {self.z_max}]")
+
+
+@dataclass(frozen=True)
+class VICGConfig:
+    """Virtual Imaging Constraint Guidance gains (eq. 26-36)."""
+
+    s_v: float = _f(1.5, gt=0.0)  # look-ahead distance of the virtual plane (m)
+    k_a: float = _f(0.5, gt=0.0)  # attraction gain (eq. 31)
+    k_vicg: float = _f(1.2, gt=0.0)  # repulsion gain k_vic (eq. 32)
+    k_p: float = _f(1.0, gt=0.0)  # intrusion exponent gain (eq. 29)
+    eps: float = _f(0.05, gt=0.0)  # (eq. 29)
+    sector_deg: float = _f(70.0, gt=0.0, le=180.0)  # half-angle of the forward sector
+    sector_ramp_deg: float = _f(15.0, gt=0.0)  # width of the smooth activation ramp (eq. 27)
+    kappa_m: float = _f(1.0, gt=0.0)  # filter pull toward the target azimuth (eq. 35)
+    kappa_f: float = _f(4.0, gt=0.0)  # filter gain on the avoidance heading (eq. 35)
+    influence_max: float = _f(3.0, gt=0.0)  # the aggregated Psi_1, Psi_2 are bounded by this
+
+
+@dataclass(frozen=True)
+class ADPConfig:
+    """ADP terminal cost (eq. 43-47)."""
+
+    gamma: float = _f(0.98, gt=0.0, lt=1.0)
+    alpha_td: float = _f(0.01, ge=0.0)
+    num_centres: int = _f(16, ge=1)
+    p_init: float = _f(1.0, gt=0.0)  # P_risk = P_safe = p_init * I at start
+    obstacle_scale: float = _f(1.0, gt=0.0)  # m_obs = clip(d_min / obstacle_scale, 0, 1)
+    enabled: bool = True  # False: fixed terminal matrix (the "without ADP" ablation)
+
+
+@dataclass(frozen=True)
+class QPConfig:
+    backend: str = _f("ipm", choices=("ipm", "qpax", "jaxopt_osqp"))
+    max_iter: int = _f(25, ge=1)
+    tol: float = _f(1e-8, gt=0.0)
+    fov_slack_weight: float = _f(1e4, gt=0.0)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """CoVG-MPC weights (eq. 11-42); names follow the paper."""
+
+    name: str = _f("covg_mpc")
+    horizon: int = _f(10, ge=1)  # H
+    q_track: tuple[float, ...] = _f((1.2,) * 8, length=8, ge=0.0)  # Q_track diagonal (pixels^-2 after scaling)
+    q_theta: float = _f(0.8, ge=0.0)  # beta in eq. 42
+    r: tuple[float, float, float, float] = _f((0.1, 0.1, 0.05, 0.05), length=4, gt=0.0)
+    s: tuple[float, float, float, float] = _f((0.05, 0.05, 0.05, 0.05), length=4, ge=0.0)
+    gain_k: float = _f(1.0, ge=0.0)  # K = gain_k * I (eq. 11), 1/s
+    alpha: float = _f(2.0, ge=1.0)  # W_eff = W (alpha I + (1 - alpha) P_g) (eq. 25)
+    mu: float = _f(0.0, ge=0.0)  # coupling coefficient (eq. 23)
+    lambda_g: float = _f(1e-3, ge=0.0)  # Tikhonov damping (eq. 19)
+    lambda_b: float = _f(1e-3, ge=0.0)  # (eq. 21)
+    pixel_scale: float = _f(100.0, gt=0.0)  # feature errors enter costs as e / pixel_scale
+    vicg: VICGConfig = VICGConfig()
+    adp: ADPConfig = ADPConfig()
+    qp: QPConfig = QPConfig()
+    depth: DepthConfig = DepthConfig()
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    dt: float = _f(0.05, gt=0.0)
+    steps: int = _f(600, ge=1)
+    pixel_noise_std: float = _f(0.0, ge=0.0)
+    seed: int = _f(0, ge=0)
+    success_px: float = _f(10.0, gt=0.0)  # RMS pixel error counting as success
+    stall_time: float = _f(5.0, gt=0.0)
+    stall_speed: float = _f(0.02, ge=0.0)
+
+
+@dataclass(frozen=True)
+class Config:
+    camera: CameraConfig
+    robot: RobotConfig
+    lidar: LidarConfig
+    scene: SceneConfig
+    controller: ControllerConfig = ControllerConfig()
+    sim: SimConfig = SimConfig()
+
+    def _check(self, path: str) -> None:
+        if self.lidar.corridor_half_width < self.robot.safety_radius * 0.5:
+            raise ConfigError(
+                "lidar.corridor_half_width",
+                self.lidar.corridor_half_width,
+                f"narrower than half the safety radius {self.robot.safety_radius}",
+            )
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------------
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(tp: Any, value: Any, path: str, rules: dict) -> Any:
+    """Convert a YAML value to the annotated type ``tp``, or raise ConfigError at ``path``."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(path, value, f"expected a mapping for section {_type_name(tp)}")
+        return _build(tp, value, path)
+    if origin in (typing.Union, types.UnionType):
+        raise TypeError(f"unions are not supported in config fields ({path})")
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(path, value, "expected a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            items = tuple(_convert(args[0], v, f"{path}[{i}]", {}) for i, v in enumerate(value))
+        else:
+            if len(value) != len(args):
+                raise ConfigError(path, value, f"expected a list of {len(args)} items")
+            items = tuple(_convert(a, v, f"{path}[{i}]", {}) for i, (a, v) in enumerate(zip(args, value)))
+        return items
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(path, value, "expected true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(path, value, "expected an integer")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(path, value, "expected a number")
+        if not math.isfinite(value):
+            raise ConfigError(path, value, "expected a finite number")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(path, value, "expected a string")
+        return value
+    raise TypeError(f"unsupported config field type {tp} at {path}")
+
+
+def _check_rules(value: Any, path: str, rules: dict) -> None:
+    if "length" in rules and len(value) != rules["length"]:
+        raise ConfigError(path, value, f"expected {rules['length']} items")
+    if "choices" in rules and value not in rules["choices"]:
+        raise ConfigError(path, value, f"must be one of {list(rules['choices'])}")
+    numbers = value if isinstance(value, tuple) else (value,)
+    for i, x in enumerate(numbers):
+        if not isinstance(x, (int, float)) or isinstance(x, bool):
+            continue
+        where = f"{path}[{i}]" if isinstance(value, tuple) else path
+        for key, ok, words in (
+            ("gt", lambda a, b: a > b, "> "),
+            ("ge", lambda a, b: a >= b, ">= "),
+            ("lt", lambda a, b: a < b, "< "),
+            ("le", lambda a, b: a <= b, "<= "),
+        ):
+            if key in rules and not ok(x, rules[key]):
+                raise ConfigError(where, x, f"must be {words}{rules[key]}")
+
+
+def _build(cls: type, data: dict, path: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    prefix = f"{path}." if path else ""
+    for key in data:
+        if key not in fields:
+            raise ConfigError(f"{prefix}{key}", data[key], f"unknown key; expected one of {sorted(fields)}")
+    kwargs = {}
+    for name, f in fields.items():
+        fpath = f"{prefix}{name}"
+        if name in data:
+            value = _convert(hints[name], data[name], fpath, dict(f.metadata))
+        elif f.default is not dataclasses.MISSING:
+            value = f.default
+        else:
+            raise ConfigError(fpath, None, "missing required value")
+        _check_rules(value, fpath, dict(f.metadata))
+        kwargs[name] = value
+    obj = cls(**kwargs)
+    if hasattr(obj, "_check"):
+        obj._check(path or "config")
+    return obj
+
+
+def config_from_dict(data: dict) -> Config:
+    """Build a validated :class:`Config` from a plain dict (as read from YAML)."""
+    if not isinstance(data, dict):
+        raise ConfigError("<root>", data, "a config file must be a YAML mapping")
+    return _build(Config, data, "")
+
+
+def load_config(path: str | Path) -> Config:
+    """Load and validate a YAML config file. Raises :class:`ConfigError` on any problem."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError("<file>", str(path), f"cannot read: {exc.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError("<file>", str(path), f"invalid YAML: {exc}") from None
+    return config_from_dict(data)
+
+
+def config_to_dict(cfg: Any) -> Any:
+    """The resolved config as plain data (tuples become lists), suitable for YAML/JSON."""
+    if dataclasses.is_dataclass(cfg):
+        return {f.name: config_to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    if isinstance(cfg, tuple):
+        return [config_to_dict(v) for v in cfg]
+    return cfg
+
+
+def replace(cfg: Config, **dotted: Any) -> Config:
+    """Return a copy with dotted-path overrides, validated: ``replace(cfg, **{"sim.steps": 10})``."""
+    data = config_to_dict(cfg)
+    for key, value in dotted.items():
+        node = data
+        parts = key.split(".")
+        for p in parts[:-1]:
+            if not isinstance(node, dict) or p not in node:
+                raise ConfigError(key, value, "unknown key")
+            node = node[p]
+        if parts[-1] not in node:
+            raise ConfigError(key, value, "unknown key")
+        node[parts[-1]] = value
+    return config_from_dict(data)
+
+
+_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+def builtin_config_path(name: str) -> Path:
+    """Path of a config shipped inside the package (``paper_sim``, ``hardware``)."""
+    p = _CONFIG_DIR / f"{name}.yaml"
+    if not p.exists():
+        choices = sorted(x.stem for x in _CONFIG_DIR.glob("*.yaml"))
+        raise ConfigError("<builtin>", name, f"no such built-in config; choose from {choices}")
+    return p
+
+
+def resolve_config(name_or_path: str | Path) -> Config:
+    """Load a config from a file path or a built-in name (``paper_sim``)."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        return load_config(p)
+    return load_config(builtin_config_path(str(name_or_path)))
