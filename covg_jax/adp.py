@@ -280,6 +280,11 @@ class TDSettings:
       log_eig_min (-6.0), log_eig_max (6.0): eigenvalues of ``L`` are clamped to this range
         after every step, so ``exp(-6) <= eig(P) <= exp(6)`` and ``cond(P) <= exp(12) ~ 1.6e5``
         for ``P_risk``, ``P_safe`` and every ``P_track(kappa)``.
+      normalise_step (True): normalised-LMS scaling of the step by ``1 / (1 + ||g||_F^2)``, with
+        ``g = (dV/dL_risk, dV/dL_safe)`` at ``e / e_scale``; makes the step size insensitive to
+        the error and value scales (``alpha_td`` in ``(0, 1]`` is then stable). The fixed point
+        (``delta = 0`` on every sample) is unchanged. ``False`` gives the plain gradient step,
+        which needs ``alpha_td * ||e / e_scale||^4 * ||P|| << 1``.
     """
 
     alpha_td: float = 0.01
@@ -356,7 +361,8 @@ def td_update(critic: CriticParams, e, kappa, cost, e_next, kappa_next, settings
     (Daleckii-Krein, self-adjoint), the factors ``(1 - kappa)``, ``kappa`` coming from eq. 46.
     Under the log-Euclidean metric the Riemannian gradient step is this Euclidean step on ``L``:
 
-        S_X = alpha_td * clip(d, +-delta_clip) * dV/dL_X
+        S_X = alpha_td * clip(d, +-delta_clip) * dV/dL_X / (1 + ||g||_F^2)   (normalise_step)
+        g   = (dV/dL_risk, dV/dL_safe)
         (S_risk, S_safe) <- (S_risk, S_safe) * min(1, step_clip / ||(S_risk, S_safe)||_F)
         L_X' = clamp_log_eigs(sym(L_X + S_X), log_eig_min, log_eig_max),   P_X' = expm(L_X').
 
@@ -407,8 +413,9 @@ def td_loss(critic: CriticParams, batch: Transition, settings: TDSettings = TDSe
     ``d_k`` is the normalised TD error of :func:`td_update` (``e / e_scale``,
     ``cost / e_scale^2``) with ``stop_gradient`` on the target ``c~ + gamma V(e~', kappa')``, so
     ``jax.grad(td_loss)`` w.r.t. the critic's ``L`` is the mean of the per-transition
-    semi-gradients (the unclipped, un-averaged step of :func:`td_update` divided by
-    ``-alpha_td``). No clipping is applied here; after an optax step, re-project with
+    semi-gradients ``-d_k dV/dL`` (the step of :func:`td_update` before clipping and NLMS
+    scaling, divided by ``-alpha_td``). No clipping is applied here; after an optax step,
+    re-project with
     :func:`project_critic` to keep the condition-number bound.
     """
     kappa = jnp.clip(batch.kappa, 0.0, 1.0)

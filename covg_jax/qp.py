@@ -581,21 +581,24 @@ def random_qp(key, n: int = 50, m: int = 330, dtype=jnp.float64, box: bool = Tru
     """A random feasible QP shaped like our MPC QP, with active constraints at the optimum.
 
     H = M M^T / n + 0.1 I; if box and m >= 2n the first 2n rows are input boxes |x_i| <= 1, the
-    rest Gaussian rows; d makes x_f (|x_f| <= 0.3) strictly feasible; f = -H x_u with x_u ~
-    spread * N(0, 1) far outside, so a good number of rows are active.  Returns (H, f, C, d).
+    rest random unit-norm rows; d makes x_f (|x_f| <= 0.3) strictly feasible (margins 0.1-0.6);
+    f = -H x_u with x_u ~ spread * N(0, 1) outside, so that rows are active at the optimum
+    (about 10-25 of 330 at the MPC size with the default spread).  Returns (H, f, C, d).
     """
     k = jax.random.split(key, 5)
     M = jax.random.normal(k[0], (n, n), dtype)
     H = M @ M.T / n + 0.1 * jnp.eye(n, dtype=dtype)
-    if box and m >= 2 * n:
-        G = jax.random.normal(k[1], (m - 2 * n, n), dtype)
-        C = jnp.concatenate([jnp.eye(n, dtype=dtype), -jnp.eye(n, dtype=dtype), G], axis=0)
-    else:
-        C = jax.random.normal(k[1], (m, n), dtype)
+    nb = 2 * n if (box and m >= 2 * n) else 0
+    G = jax.random.normal(k[1], (m - nb, n), dtype)
+    G = G / jnp.linalg.norm(G, axis=1, keepdims=True)
     x_f = 0.3 * jax.random.uniform(k[2], (n,), dtype, -1.0, 1.0)
-    d = C @ x_f + 0.1 + jnp.abs(jax.random.normal(k[3], (m,), dtype))
-    if box and m >= 2 * n:
-        d = d.at[: 2 * n].set(1.0)
+    dG = G @ x_f + 0.1 + 0.5 * jax.random.uniform(k[3], (m - nb,), dtype)
+    if nb:
+        eye = jnp.eye(n, dtype=dtype)
+        C = jnp.concatenate([eye, -eye, G], axis=0)
+        d = jnp.concatenate([jnp.ones((nb,), dtype), dG])
+    else:
+        C, d = G, dG
     x_u = spread * jax.random.normal(k[4], (n,), dtype)
     f = -H @ x_u
     return H, f, C, d
