@@ -89,7 +89,10 @@ controller:
   mu: 0.0
   lambda_g: 0.001
   lambda_b: 0.001
-  pixel_scale: 100.0
+  pixel_scale: 350.0
+  border_band_px: 60.0
+  border_gain: 2.0
+  unreliable_weight: 0.05
   vicg:
     s_v: 1.5                # paper
     k_a: 0.5                # paper
@@ -98,9 +101,11 @@ controller:
     eps: 0.05
     sector_deg: 70.0
     sector_ramp_deg: 15.0
-    kappa_m: 1.0
-    kappa_f: 4.0
+    kappa_m: 2.0
+    kappa_f: 2.0
     influence_max: 3.0
+    obstacle_point_radius: 0.05
+    center_ramp_deg: 2.0
   adp:
     gamma: 0.98             # paper
     alpha_td: 0.01          # paper

@@ -52,18 +52,17 @@ scene:
   point_gimbal_at_target: true
   max_obstacles: 8
   max_vertices: 8
-  # ours: non-convex obstacles between start and goal, built from convex pieces
+  # ours: non-convex obstacles between start and goal, built from convex pieces. The direct
+  # route north is blocked by an L-shaped wall whose leg closes its east end; the free way round
+  # is on the target's (west) side, past a post; a U-shaped pocket east of the route is a trap.
   obstacles:
-    # an L-shaped wall across the direct path: a bar and a leg going north on its east end
-    - {kind: box, center: [7.9, 1.0], size: [2.2, 0.3], yaw: 0.0}
-    - {kind: box, center: [8.85, 1.75], size: [0.3, 1.2], yaw: 0.0}
-    # a U-shaped pocket further north-west, open toward the south
-    - {kind: box, center: [6.6, 3.0], size: [1.4, 0.25], yaw: 0.0}
-    - {kind: box, center: [6.0, 2.55], size: [0.25, 0.9], yaw: 0.0}
-    - {kind: box, center: [7.2, 2.55], size: [0.25, 0.9], yaw: 0.0}
-    # round posts
-    - {kind: circle, center: [6.3, -0.4], radius: 0.35}
-    - {kind: circle, center: [9.9, 2.6], radius: 0.3}
+    - {kind: box, center: [8.0, 1.2], size: [2.4, 0.3], yaw: 0.0}     # L: bar across the route
+    - {kind: box, center: [9.05, 0.55], size: [0.3, 1.0], yaw: 0.0}   # L: leg south at its east end
+    - {kind: box, center: [10.6, 2.8], size: [0.25, 1.4], yaw: 0.0}   # U: back
+    - {kind: box, center: [10.1, 2.1], size: [1.0, 0.25], yaw: 0.0}   # U: lower arm
+    - {kind: box, center: [10.1, 3.5], size: [1.0, 0.25], yaw: 0.0}   # U: upper arm
+    - {kind: circle, center: [6.0, 2.8], radius: 0.35}                # post west of the route
+    - {kind: circle, center: [6.9, -1.2], radius: 0.3}                # post near the start
   motion:                   # static target
     velocity: [0.0, 0.0, 0.0]
   random:                   # sweeps: obstacles between start and goal, jittered poses
@@ -97,7 +96,10 @@ controller:
   mu: 0.0
   lambda_g: 0.001
   lambda_b: 0.001
-  pixel_scale: 100.0
+  pixel_scale: 400.0
+  border_band_px: 60.0
+  border_gain: 2.0
+  unreliable_weight: 0.05
   vicg:
     s_v: 1.5
     k_a: 0.5
@@ -106,9 +108,11 @@ controller:
     eps: 0.05
     sector_deg: 70.0
     sector_ramp_deg: 15.0
-    kappa_m: 1.0
-    kappa_f: 4.0
+    kappa_m: 2.0
+    kappa_f: 2.0
     influence_max: 3.0
+    obstacle_point_radius: 0.05
+    center_ramp_deg: 2.0
   adp:
     gamma: 0.98
     alpha_td: 0.01

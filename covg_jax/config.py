@@ -275,9 +275,15 @@ class VICGConfig:
     eps: float = _f(0.05, gt=0.0)  # (eq. 29)
     sector_deg: float = _f(70.0, gt=0.0, le=180.0)  # half-angle of the forward sector
     sector_ramp_deg: float = _f(15.0, gt=0.0)  # width of the smooth activation ramp (eq. 27)
-    kappa_m: float = _f(1.0, gt=0.0)  # filter pull toward the target azimuth (eq. 35)
-    kappa_f: float = _f(4.0, gt=0.0)  # filter gain on the avoidance heading (eq. 35)
+    kappa_m: float = _f(2.0, gt=0.0)  # filter pull toward the target azimuth (eq. 35), 1/s
+    kappa_f: float = _f(2.0, gt=0.0)  # filter gain on the avoidance heading (eq. 35), 1/s
     influence_max: float = _f(3.0, gt=0.0)  # the aggregated Psi_1, Psi_2 are bounded by this
+    obstacle_point_radius: float = _f(0.05, ge=0.0)  # r_obs of one lidar point (eq. 28), m
+    center_ramp_deg: float = _f(2.0, gt=0.0)  # smooth left/right split around bearing 0
+
+    def _check(self, path: str) -> None:
+        if self.sector_ramp_deg >= self.sector_deg:
+            raise ConfigError(f"{path}.sector_ramp_deg", self.sector_ramp_deg, f"must be < sector_deg = {self.sector_deg}")
 
 
 @dataclass(frozen=True)
@@ -316,6 +322,9 @@ class ControllerConfig:
     lambda_g: float = _f(1e-3, ge=0.0)  # Tikhonov damping (eq. 19)
     lambda_b: float = _f(1e-3, ge=0.0)  # (eq. 21)
     pixel_scale: float = _f(100.0, gt=0.0)  # feature errors enter costs as e / pixel_scale
+    border_band_px: float = _f(60.0, gt=0.0)  # W grows for features closer than this to a border (eq. 12)
+    border_gain: float = _f(2.0, ge=0.0)  # W block factor at the border is 1 + border_gain
+    unreliable_weight: float = _f(0.05, gt=0.0, le=1.0)  # W factor of a feature not visible (eq. 12)
     vicg: VICGConfig = VICGConfig()
     adp: ADPConfig = ADPConfig()
     qp: QPConfig = QPConfig()

@@ -98,6 +98,8 @@ class QPSettings:
     warm_start: bool = struct.field(pytree_node=False, default=True)
     # fraction to the boundary in the interior point line search
     step_fraction: float = struct.field(pytree_node=False, default=0.99)
+    # iterative-refinement steps per Newton solve in the interior point
+    refine: int = struct.field(pytree_node=False, default=1)
     # "kkt": our implicit KKT VJP for every backend; "native": the backend's own VJP
     diff: str = struct.field(pytree_node=False, default="kkt")
     qpax_target_kappa: float = struct.field(pytree_node=False, default=1e-7)
@@ -320,6 +322,11 @@ def _ipm_forward(H, f, C, d, warm_x, settings: QPSettings):
         def newton(r3):  # z ds + s dz = r3
             rhs = -rd - Cs.T @ (r3 / s + w * rp)
             dx = _fsolve(F, rhs, ls)
+            for _ in range(settings.refine):
+                # iterative refinement on the unreduced dual row H dx + C^T dz = -rd, whose
+                # residual is far more accurate than that of the ill-conditioned reduced system
+                dz = r3 / s + w * (rp + Cs @ dx)
+                dx = dx - _fsolve(F, H @ dx + Cs.T @ dz + rd, ls)
             Cdx = Cs @ dx
             ds_ = -rp - Cdx
             dz = r3 / s + w * (rp + Cdx)

@@ -84,7 +84,8 @@ def _dd_exp(w):
     x = 0.5 * (a - b)
     small = jnp.abs(x) < 1e-4
     xs = jnp.where(small, 1.0, x)
-    sinhc = jnp.where(small, 1.0 + x * x / 6.0, jnp.sinh(xs) / xs)
+    # sinh via expm1: no cancellation for small |x| (float32 safe)
+    sinhc = jnp.where(small, 1.0 + x * x / 6.0, (jnp.expm1(xs) - jnp.expm1(-xs)) / (2.0 * xs))
     return jnp.exp(0.5 * (a + b)) * sinhc
 
 
@@ -95,7 +96,8 @@ def _dd_log(w):
     d = (a - b) / s
     small = jnp.abs(d) < 1e-4
     ds = jnp.where(small, 0.5, d)
-    atanhc = jnp.where(small, 1.0 + d * d / 3.0, jnp.arctanh(ds) / ds)
+    # atanh via log1p: no cancellation for small |d| (float32 safe)
+    atanhc = jnp.where(small, 1.0 + d * d / 3.0, (jnp.log1p(ds) - jnp.log1p(-ds)) / (2.0 * ds))
     return 2.0 / s * atanhc
 
 

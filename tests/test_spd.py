@@ -103,7 +103,9 @@ def test_roundtrip_hypothesis(n, seed, scale):
     L = rand_sym(n, scale, rng)
     P = np.asarray(expm_sym(L))
     assert bool(is_spd(P))
-    np.testing.assert_allclose(np.asarray(logm_spd(P)), L, atol=1e-9 * max(1.0, np.abs(L).max()))
+    # round-off in the small eigenvalues of P is ~eps * lambda_max: log error ~ eps * cond(P)
+    tol = 1e-11 + 1e-14 * np.linalg.cond(P) * max(1.0, np.abs(L).max())
+    np.testing.assert_allclose(np.asarray(logm_spd(P)), L, atol=tol)
 
 
 # --- derivatives ------------------------------------------------------------------------------
@@ -240,3 +242,17 @@ def test_eigh_sym():
     A = RNG.normal(size=(4, 4))
     w, V = eigh_sym(A)
     np.testing.assert_allclose(np.asarray(V @ jnp.diag(w) @ V.T), 0.5 * (A + A.T), atol=1e-13)
+
+
+def test_float32():
+    L = with_eigs([0.3, 0.3 + 3e-4, -1.0, 1.0]).astype(np.float32)
+    H = rand_sym(4).astype(np.float32)
+    P = expm_sym(L)
+    assert P.dtype == jnp.float32
+    d = jax.jvp(expm_sym, (jnp.asarray(L),), (jnp.asarray(H),))[1]
+    assert d.dtype == jnp.float32
+    ref = jvp(expm_sym, L.astype(np.float64), H.astype(np.float64))
+    np.testing.assert_allclose(np.asarray(d), ref, rtol=1e-5, atol=1e-5)
+    dl = jax.jvp(logm_spd, (P,), (jnp.asarray(H),))[1]
+    refl = jvp(logm_spd, np.asarray(P, np.float64), H.astype(np.float64))
+    np.testing.assert_allclose(np.asarray(dl), refl, rtol=1e-4, atol=1e-4)

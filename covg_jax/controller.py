@@ -1,0 +1,279 @@
+"""The CoVG-MPC step (paper A section III): sense -> learn -> guide -> plan -> act.
+
+    u, state', info = step(params, state, obs)
+
+* ``params`` (:class:`ControllerParams`) are the learnable parameters: the RBF risk map (eq. 44)
+  and the initial critic (eq. 45-46). They are what training, checkpoints and export handle.
+* ``state`` (:class:`ControllerState`) is everything that evolves online: the critic adapted by TD
+  (initialised from ``params``), the VICG filter state (eq. 35), the depth estimate, the last
+  applied input, the previous plan (warm start and fallback), the previous transition for TD.
+* ``obs`` (:class:`Observation`) is what the robot senses: pixels with a visibility mask, the
+  lidar scan and the odometry/encoder state [x, y, theta, psi, phi].
+
+Order within one call (the paper's sense-plan-act-learn loop; the learning on the transition
+k-1 -> k is done as soon as e_k is observed, which is the same sequence):
+
+1. sanitise the observation (non-finite pixels -> not visible, non-finite beams -> no hit);
+2. update the depth estimate from (s_{k-1}, s_k) and the last applied input (section II.A);
+3. margins m_k (eq. 43) -> kappa_k (eq. 44);
+4. TD update of (P_risk, P_safe) on (e_{k-1}, kappa_{k-1}, c_{k-1}, e_k, kappa_k) (eq. 47);
+5. VICG heading reference theta_ref (eq. 26-36);
+6. assemble and solve the QP (eq. 37-42) with P_track(kappa_k) (eq. 46);
+7. apply the first input (saturated), or the fallback when the solve failed.
+
+Fallback (status ``fallback``): when the QP status is not usable (infeasible-looking or
+non-finite, or the observation is unusable), the next input of the previous plan is used once if
+that plan came from a good solve; otherwise the base stops (v = omega = 0) while the gimbal keeps
+tracking with the posture-priority gimbal rate u_g* of eq. 19. Either is saturated to the rate
+and box limits. The TD stage cost c_k (eq. 47) is the MPC stage cost on the realised step:
+e~^T W e~ + u^T R u + beta wrap(theta - theta_ref)^2 (e~ = e / pixel_scale).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax import Array
+
+from . import adp, allocation, camera, depth, kinematics as kin, lidar, mpc, qp, vicg
+from .config import Config
+
+# status bits of info.flags
+FLAG_QP_FAILED = 1
+FLAG_FALLBACK = 2
+FLAG_BAD_PIXELS = 4
+FLAG_BAD_LIDAR = 8
+FLAG_BAD_STATE = 16
+FLAG_NO_FEATURES = 32
+
+
+@struct.dataclass
+class Observation:
+    s: Array  # (8,) pixels
+    visible: Array  # (4,) bool
+    lidar: lidar.LidarScan
+    state: Array  # (5,) odometry + gimbal encoders
+
+
+@struct.dataclass
+class ControllerParams:
+    rbf: adp.RBFParams
+    critic: adp.CriticParams  # initial critic (pretrained or P = p_init I)
+
+
+@struct.dataclass
+class ControllerState:
+    critic: adp.CriticParams
+    delta_filtered: Array  # VICG filter (eq. 35)
+    depth: depth.DepthEstimate
+    u_last: Array  # (4,)
+    plan: Array  # (H, 4) last plan
+    plan_ok: Array  # bool
+    s_prev: Array  # (8,)
+    visible_prev: Array  # (4,)
+    state_prev: Array  # (5,)
+    e_prev: Array  # (8,) scaled error at k-1
+    kappa_prev: Array
+    cost_prev: Array
+    has_prev: Array  # bool
+    step: Array  # int32
+
+
+@struct.dataclass
+class StepInfo:
+    qp_status: Array
+    qp_iterations: Array
+    qp_violation: Array
+    fallback: Array
+    flags: Array
+    kappa: Array
+    margins: Array
+    theta_ref: Array
+    delta_oa: Array
+    f_net: Array
+    d_min: Array
+    m_c: Array
+    td_delta: Array
+    depth: Array
+    stage_cost: Array
+    plan: Array
+
+
+def init_params(cfg: Config, dtype=jnp.float32) -> ControllerParams:
+    a = cfg.controller.adp
+    return ControllerParams(
+        rbf=adp.default_rbf_params(a.num_centres, dtype=dtype),
+        critic=adp.init_critic(8, a.p_init, dtype=dtype),
+    )
+
+
+def init_state(cfg: Config, params: ControllerParams, obs: Observation | None = None, dtype=jnp.float32) -> ControllerState:
+    Hh = cfg.controller.horizon
+    s0 = obs.s if obs is not None else jnp.zeros(8, dtype)
+    vis0 = obs.visible if obs is not None else jnp.zeros(4, bool)
+    x0 = obs.state if obs is not None else jnp.zeros(5, dtype)
+    return ControllerState(
+        critic=params.critic,
+        delta_filtered=jnp.zeros((), dtype),
+        depth=depth.init_depth(cfg.controller.depth, 4, dtype),
+        u_last=jnp.zeros(4, dtype),
+        plan=jnp.zeros((Hh, 4), dtype),
+        plan_ok=jnp.asarray(False),
+        s_prev=jnp.where(jnp.isfinite(s0), s0, 0.0).astype(dtype),
+        visible_prev=vis0 & jnp.all(jnp.isfinite(s0.reshape(4, 2)), axis=1),
+        state_prev=jnp.where(jnp.isfinite(x0), x0, 0.0).astype(dtype),
+        e_prev=jnp.zeros(8, dtype),
+        kappa_prev=jnp.ones((), dtype),
+        cost_prev=jnp.zeros((), dtype),
+        has_prev=jnp.asarray(False),
+        step=jnp.zeros((), jnp.int32),
+    )
+
+
+def qp_settings(cfg: Config) -> qp.QPSettings:
+    q = cfg.controller.qp
+    return qp.QPSettings(backend=q.backend, max_iter=q.max_iter, tol=q.tol)
+
+
+def td_settings(cfg: Config) -> adp.TDSettings:
+    a = cfg.controller.adp
+    return adp.TDSettings(alpha_td=a.alpha_td, gamma=a.gamma, e_scale=1.0)
+
+
+def beam_spacing(cfg: Config) -> float:
+    n = cfg.lidar.num_beams
+    return math.radians(cfg.lidar.fov_deg) / max(n - 1, 1)
+
+
+def step(
+    cfg: Config,
+    params: ControllerParams,
+    cstate: ControllerState,
+    obs: Observation,
+    s_star: Array,
+    Z_star: Array | None = None,
+) -> tuple[Array, ControllerState, StepInfo]:
+    """One CoVG-MPC control step. ``cfg`` is static (use ``functools.partial`` or a closure)."""
+    c = cfg.controller
+    dt = cfg.sim.dt
+    dtype = obs.s.dtype
+    K = camera.Intrinsics.from_config(cfg.camera, dtype)
+    geom = kin.Geometry.from_config(cfg.robot, dtype)
+    limits = kin.Limits.from_config(cfg.robot, dtype)
+    ps = c.pixel_scale
+
+    # 1. sanitise
+    uv = obs.s.reshape(4, 2)
+    finite_px = jnp.all(jnp.isfinite(uv), axis=1)
+    visible = obs.visible & finite_px
+    s = jnp.where(jnp.repeat(finite_px, 2), obs.s, jnp.where(jnp.isfinite(cstate.s_prev), cstate.s_prev, 0.0))
+    state_ok = jnp.all(jnp.isfinite(obs.state))
+    x = jnp.where(state_ok, obs.state, cstate.state_prev)
+    scan = lidar.sanitize_scan(obs.lidar, cfg.lidar.max_range)
+    lidar_bad = jnp.any(~jnp.isfinite(obs.lidar.ranges)) | jnp.any(~jnp.isfinite(obs.lidar.points))
+    any_visible = jnp.any(visible)
+
+    # 2. depth (trapezoid twist over the last sample, eq. 6)
+    twist = 0.5 * (kin.camera_jacobian(cstate.state_prev, geom) + kin.camera_jacobian(x, geom)) @ cstate.u_last
+    est = jax.lax.cond(
+        cstate.has_prev,
+        lambda: depth.update_depth(cstate.depth, c.depth, K, cstate.s_prev, s, twist, dt, visible & cstate.visible_prev),
+        lambda: cstate.depth,
+    )
+    Z = est.Z
+
+    # 3. margins and risk factor
+    A0 = kin.feature_jacobian(K, x, geom, s, Z)
+    clr = lidar.clearances(scan, cfg.robot.safety_radius, cfg.lidar.corridor_half_width, cfg.lidar.max_range)
+    m = adp.margins(s, K.width, K.height, cfg.camera.border_px, A0[:, 2:], cstate.u_last, limits.u_min, limits.u_max, clr.d_min, c.adp.obstacle_scale)
+    kappa = adp.risk_factor(params.rbf, m)
+    e = (s - s_star) / ps
+
+    # 4. TD on the previous transition
+    tds = td_settings(cfg)
+    learn = cstate.has_prev & c.adp.enabled & (c.adp.alpha_td > 0)
+    critic_new, td_delta, _ = adp.td_update(cstate.critic, cstate.e_prev, cstate.kappa_prev, cstate.cost_prev, e, kappa, tds)
+    critic = jax.tree_util.tree_map(lambda a, b: jnp.where(learn, a, b), critic_new, cstate.critic)
+    P_track = adp.p_track(critic, kappa if c.adp.enabled else jnp.ones((), dtype))
+
+    # 5. VICG
+    wRc = kin.camera_pose(x, geom)[:3, :3]
+    xn, yn = camera.normalized(K, s)
+    wv = visible.astype(dtype)
+    nvis = jnp.maximum(jnp.sum(wv), 1.0)
+    centroid = jnp.stack([jnp.sum(xn * wv) / nvis, jnp.sum(yn * wv) / nvis])
+    theta_t = vicg.target_azimuth(wRc, centroid)
+    theta_t = jnp.where(any_visible, theta_t, x[2] + x[3])  # no feature: keep looking where the camera looks
+    g = vicg.vicg_step(scan.points, scan.hit, x[2], theta_t, cstate.delta_filtered, dt, cfg.robot.safety_radius, beam_spacing(cfg), c.vicg)
+    q_theta_on = c.q_theta
+
+    # 6. QP
+    U_bar = jnp.where(cstate.plan_ok, jnp.concatenate([cstate.plan[1:], cstate.plan[-1:]], axis=0), jnp.zeros_like(cstate.plan))
+    U_bar = jax.vmap(lambda u: jnp.clip(u, limits.u_min, limits.u_max))(U_bar)
+    prob = mpc.assemble(cfg, K, geom, limits, x, s, Z, visible, s_star, g.theta_ref, cstate.u_last, U_bar, P_track, Z_star)
+    warm = jnp.concatenate([U_bar.reshape(-1), jnp.zeros(c.horizon, dtype)])
+    sol = qp.solve(prob.H, prob.f, prob.C, prob.d, qp_settings(cfg), warm_x=warm)
+    plan = sol.x[: 4 * c.horizon].reshape(c.horizon, 4)
+    qp_failed = (sol.status >= qp.INFEASIBLE) | ~jnp.all(jnp.isfinite(plan))
+    obs_bad = ~state_ok | ~any_visible
+
+    # 7. act, or fall back
+    w = allocation.feature_metric(K, s, visible, jnp.asarray(c.q_track, dtype), cfg.camera.border_px, c.border_band_px, c.border_gain, c.unreliable_weight)
+    ppc = allocation.posture_priority(A0, w, -c.gain_k * (s - s_star), c.lambda_g, c.lambda_b)
+    stop_and_track = jnp.concatenate([jnp.zeros(2, dtype), jnp.where(any_visible, ppc.u_g, 0.0)])
+    fallback_u = jnp.where(cstate.plan_ok, U_bar[0], stop_and_track)
+    fallback = qp_failed | obs_bad
+    u_cmd = jnp.where(fallback, fallback_u, plan[0])
+    u_cmd = jnp.where(jnp.all(jnp.isfinite(u_cmd)), u_cmd, jnp.zeros(4, dtype))
+    u = kin.saturate_input(u_cmd, cstate.u_last, limits, dt)
+
+    # stage cost for TD (eq. 47), consistent with the MPC stage cost
+    stage = e @ (w * e) + u @ (jnp.asarray(c.r, dtype) * u) + q_theta_on * vicg.wrap(x[2] - g.theta_ref) ** 2
+
+    flags = (
+        qp_failed.astype(jnp.int32) * FLAG_QP_FAILED
+        + fallback.astype(jnp.int32) * FLAG_FALLBACK
+        + jnp.any(~finite_px).astype(jnp.int32) * FLAG_BAD_PIXELS
+        + lidar_bad.astype(jnp.int32) * FLAG_BAD_LIDAR
+        + (~state_ok).astype(jnp.int32) * FLAG_BAD_STATE
+        + (~any_visible).astype(jnp.int32) * FLAG_NO_FEATURES
+    )
+    new_plan = jnp.where(fallback, U_bar, plan)
+    new_state = ControllerState(
+        critic=critic,
+        delta_filtered=g.delta_filtered,
+        depth=est,
+        u_last=u,
+        plan=new_plan,
+        plan_ok=~fallback,
+        s_prev=s,
+        visible_prev=visible,
+        state_prev=x,
+        e_prev=e,
+        kappa_prev=kappa,
+        cost_prev=stage,
+        has_prev=jnp.asarray(True),
+        step=cstate.step + 1,
+    )
+    info = StepInfo(
+        qp_status=sol.status,
+        qp_iterations=sol.iterations,
+        qp_violation=sol.primal_violation,
+        fallback=fallback,
+        flags=flags,
+        kappa=kappa,
+        margins=m,
+        theta_ref=g.theta_ref,
+        delta_oa=g.delta_oa,
+        f_net=g.f_net,
+        d_min=clr.d_min,
+        m_c=clr.m_c,
+        td_delta=td_delta,
+        depth=Z,
+        stage_cost=stage,
+        plan=plan,
+    )
+    return u, new_state, info
