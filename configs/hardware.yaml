@@ -93,6 +93,7 @@ controller:
   border_band_px: 60.0
   border_gain: 2.0
   unreliable_weight: 0.05
+  corridor_speed_limit: true
   vicg:
     s_v: 1.5                # paper
     k_a: 0.5                # paper
@@ -103,7 +104,7 @@ controller:
     sector_ramp_deg: 15.0
     kappa_m: 2.0
     kappa_f: 2.0
-    influence_max: 3.0
+    exp_cap: 2.0
     obstacle_point_radius: 0.05
     center_ramp_deg: 2.0
   adp:

@@ -47,22 +47,22 @@ scene:
   # gimbal pointing at the target centroid. The paper says "in the vicinity of (5, 5)": the tilted
   # panel of eq. 48 is seen well only from its +x side, so the goal is 3 m east of its centre.
   desired_state: [8.0, 5.0, 3.14159265, 0.0, 0.0]
-  # ours: start south of the goal, heading north, gimbal pointing at the target
-  start_state: [8.0, -2.5, 1.57079633, 0.0, 0.0]
+  # ours: start south-east of the goal, heading for it, gimbal pointing at the target
+  start_state: [12.0, 1.0, 2.42, 0.0, 0.0]
   point_gimbal_at_target: true
   max_obstacles: 8
   max_vertices: 8
   # ours: non-convex obstacles between start and goal, built from convex pieces. The direct
-  # route north is blocked by an L-shaped wall whose leg closes its east end; the free way round
-  # is on the target's (west) side, past a post; a U-shaped pocket east of the route is a trap.
+  # route is blocked by an L-shaped wall (a bar across the route, a leg at its south-west end);
+  # the free way round is north of the bar; a U-shaped pocket south of the route is a trap.
   obstacles:
-    - {kind: box, center: [8.0, 1.2], size: [2.4, 0.3], yaw: 0.0}     # L: bar across the route
-    - {kind: box, center: [9.05, 0.55], size: [0.3, 1.0], yaw: 0.0}   # L: leg south at its east end
-    - {kind: box, center: [10.6, 2.8], size: [0.25, 1.4], yaw: 0.0}   # U: back
-    - {kind: box, center: [10.1, 2.1], size: [1.0, 0.25], yaw: 0.0}   # U: lower arm
-    - {kind: box, center: [10.1, 3.5], size: [1.0, 0.25], yaw: 0.0}   # U: upper arm
-    - {kind: circle, center: [6.0, 2.8], radius: 0.35}                # post west of the route
-    - {kind: circle, center: [6.9, -1.2], radius: 0.3}                # post near the start
+    - {kind: box, center: [10.0, 3.0], size: [2.4, 0.3], yaw: 0.85}    # L: bar across the route
+    - {kind: box, center: [9.55, 1.7], size: [0.3, 1.2], yaw: 0.85}    # L: leg at its south-west end
+    - {kind: box, center: [7.9, 2.0], size: [0.25, 1.4], yaw: 0.0}     # U: back
+    - {kind: box, center: [8.4, 1.3], size: [1.0, 0.25], yaw: 0.0}     # U: lower arm
+    - {kind: box, center: [8.4, 2.7], size: [1.0, 0.25], yaw: 0.0}     # U: upper arm
+    - {kind: circle, center: [10.6, 5.4], radius: 0.35}                # post north of the route
+    - {kind: circle, center: [12.4, 3.0], radius: 0.3}                 # post near the start
   motion:                   # static target
     velocity: [0.0, 0.0, 0.0]
   random:                   # sweeps: obstacles between start and goal, jittered poses
@@ -100,6 +100,7 @@ controller:
   border_band_px: 60.0
   border_gain: 2.0
   unreliable_weight: 0.05
+  corridor_speed_limit: true
   vicg:
     s_v: 1.5
     k_a: 0.5
@@ -110,7 +111,7 @@ controller:
     sector_ramp_deg: 15.0
     kappa_m: 2.0
     kappa_f: 2.0
-    influence_max: 3.0
+    exp_cap: 2.0
     obstacle_point_radius: 0.05
     center_ramp_deg: 2.0
   adp:

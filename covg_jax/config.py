@@ -277,7 +277,7 @@ class VICGConfig:
     sector_ramp_deg: float = _f(15.0, gt=0.0)  # width of the smooth activation ramp (eq. 27)
     kappa_m: float = _f(2.0, gt=0.0)  # filter pull toward the target azimuth (eq. 35), 1/s
     kappa_f: float = _f(2.0, gt=0.0)  # filter gain on the avoidance heading (eq. 35), 1/s
-    influence_max: float = _f(3.0, gt=0.0)  # the aggregated Psi_1, Psi_2 are bounded by this
+    exp_cap: float = _f(2.0, gt=0.0)  # Psi_j = exp(min(k_p rho/(d^2+eps), exp_cap)) (eq. 29), so Psi <= e^cap
     obstacle_point_radius: float = _f(0.05, ge=0.0)  # r_obs of one lidar point (eq. 28), m
     center_ramp_deg: float = _f(2.0, gt=0.0)  # smooth left/right split around bearing 0
 
@@ -325,6 +325,7 @@ class ControllerConfig:
     border_band_px: float = _f(60.0, gt=0.0)  # W grows for features closer than this to a border (eq. 12)
     border_gain: float = _f(2.0, ge=0.0)  # W block factor at the border is 1 + border_gain
     unreliable_weight: float = _f(0.05, gt=0.0, le=1.0)  # W factor of a feature not visible (eq. 12)
+    corridor_speed_limit: bool = True  # soft rows from the corridor margin m_c (eq. 10), see mpc.py
     vicg: VICGConfig = VICGConfig()
     adp: ADPConfig = ADPConfig()
     qp: QPConfig = QPConfig()

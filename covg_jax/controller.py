@@ -213,7 +213,9 @@ def step(
     # 6. QP
     U_bar = jnp.where(cstate.plan_ok, jnp.concatenate([cstate.plan[1:], cstate.plan[-1:]], axis=0), jnp.zeros_like(cstate.plan))
     U_bar = jax.vmap(lambda u: jnp.clip(u, limits.u_min, limits.u_max))(U_bar)
-    prob = mpc.assemble(cfg, K, geom, limits, x, s, Z, visible, s_star, g.theta_ref, cstate.u_last, U_bar, P_track, Z_star)
+    prob = mpc.assemble(
+        cfg, K, geom, limits, x, s, Z, visible, s_star, g.theta_ref, cstate.u_last, U_bar, P_track, Z_star, corridor_margin=clr.m_c
+    )
     warm = jnp.concatenate([U_bar.reshape(-1), jnp.zeros(c.horizon, dtype)])
     sol = qp.solve(prob.H, prob.f, prob.C, prob.d, qp_settings(cfg), warm_x=warm)
     plan = sol.x[: 4 * c.horizon].reshape(c.horizon, 4)

@@ -33,6 +33,13 @@ s_min - sigma_i <= s_{k+i|k} <= s_max + sigma_i for i = 1..H (16H, rows of featu
 not visible are disabled), gimbal angle box psi/phi_{k+i+1} within limits +- sigma_i (4H), and
 sigma >= 0 (H). FOV and angle rows are soft, so the QP is always feasible (U = clip(u_last) with
 large sigma satisfies every row).
+
+Corridor rows (our addition, ``controller.corridor_speed_limit``; the paper names path
+feasibility m_c >= 0 (eq. 10) as an objective but gives no rows for it): with m_c the forward
+corridor margin, the distance driven forward within the horizon stays below it,
+dt sum_{j<=i} v_j <= m_c + sigma_i, and the speed below the stopping speed,
+v_i <= sqrt(2 a_v m_c) + sigma_i (a_v: the v rate limit), 2H soft rows. They make the base slow
+down before an obstacle in its corridor while VICG turns it away; they add no non-convexity.
 """
 
 from __future__ import annotations
@@ -127,6 +134,7 @@ def assemble(
     U_bar: Array,
     P_track: Array,
     Z_star: Array | None = None,
+    corridor_margin: Array | None = None,
 ) -> QPProblem:
     """Build the QP (eq. 41-42) for one control step. ``U_bar`` is (H, 4)."""
     c = cfg.controller
@@ -235,15 +243,23 @@ def assemble(
         (jnp.concatenate([Tang, -sig2], axis=2).reshape(2 * Hh, n), jnp.tile(limits.angle_max - ang, Hh)),
         (jnp.concatenate([-Tang, -sig2], axis=2).reshape(2 * Hh, n), jnp.tile(ang - limits.angle_min, Hh)),
     ]
+    if c.corridor_speed_limit:
+        m_c = jnp.maximum(jnp.asarray(cfg.lidar.max_range if corridor_margin is None else corridor_margin, dtype), 0.0)
+        Ev = E[:, 0, :]  # (H, 4H) picks v_i
+        sigI = -jnp.eye(Hh, dtype=dtype)
+        rows += [
+            (jnp.concatenate([dt * lower @ Ev, sigI], 1), jnp.full((Hh,), m_c, dtype)),
+            (jnp.concatenate([Ev, sigI], 1), jnp.full((Hh,), jnp.sqrt(2.0 * limits.du_max[0] * m_c), dtype)),
+        ]
     rows.append((jnp.concatenate([jnp.zeros((Hh, nU), dtype), -jnp.eye(Hh, dtype=dtype)], 1), jnp.zeros(Hh, dtype)))
     C = jnp.concatenate([r[0] for r in rows], axis=0)
     d = jnp.concatenate([r[1] for r in rows], axis=0)
     return QPProblem(H=Hmat, f=fvec, C=C, d=d, Ts=T * ps, U_bar=Ub, prediction=pred, w_eff0=W_eff[0], P_g0=P_g[0])
 
 
-def num_rows(horizon: int) -> int:
-    """Rows of C for a horizon: 8H + 8H + 16H + 4H + H."""
-    return 37 * horizon
+def num_rows(horizon: int, corridor_rows: bool = True) -> int:
+    """Rows of C for a horizon: 8H + 8H + 16H + 4H (+ 2H corridor) + H."""
+    return (39 if corridor_rows else 37) * horizon
 
 
 def plan_cost(problem: QPProblem, z: Array) -> Array:

@@ -88,8 +88,11 @@ class QPSettings:
 
     backend: str = struct.field(pytree_node=False, default="ipm")
     max_iter: int = struct.field(pytree_node=False, default=25)
-    # tolerance on max(relative primal residual, relative dual residual, max s*z / cost scale)
-    tol: float = struct.field(pytree_node=False, default=1e-8)
+    # solved when the relative primal residual and max(s*z)/cost scale are <= tol and the relative
+    # dual residual is <= dual_tol (the dual residual of an interior point stalls near 1e-9 from
+    # round-off in the ill-conditioned normal equations while x keeps converging)
+    tol: float = struct.field(pytree_node=False, default=1e-10)
+    dual_tol: float = struct.field(pytree_node=False, default=1e-8)
     # status INFEASIBLE when max_i (C_i x - d_i)/|C_i| > violation_tol * (1 + max_i |d_i|/|C_i|)
     violation_tol: float = struct.field(pytree_node=False, default=1e-6)
     linear_solver: str = struct.field(pytree_node=False, default="chol_jnp")
@@ -98,8 +101,6 @@ class QPSettings:
     warm_start: bool = struct.field(pytree_node=False, default=True)
     # fraction to the boundary in the interior point line search
     step_fraction: float = struct.field(pytree_node=False, default=0.99)
-    # iterative-refinement steps per Newton solve in the interior point
-    refine: int = struct.field(pytree_node=False, default=1)
     # "kkt": our implicit KKT VJP for every backend; "native": the backend's own VJP
     diff: str = struct.field(pytree_node=False, default="kkt")
     qpax_target_kappa: float = struct.field(pytree_node=False, default=1e-7)
@@ -226,7 +227,7 @@ def _assess(H, f, C, d, x, s, z, iterations, settings: QPSettings) -> QPSolution
         & jnp.all(jnp.isfinite(C))
         & jnp.all(jnp.isfinite(d))
     )
-    converged = jnp.maximum(jnp.maximum(res_p, res_d), comp) <= settings.tol
+    converged = (jnp.maximum(res_p, comp) <= settings.tol) & (res_d <= settings.dual_tol)
     status = jnp.where(
         ~finite,
         NONFINITE,
@@ -310,7 +311,7 @@ def _ipm_forward(H, f, C, d, warm_x, settings: QPSettings):
 
     def converged_at(x, s, z):
         rp, rd, cp, _ = _measures(H, f, Cs, ds, x, s, z, ones)
-        return jnp.maximum(jnp.maximum(rp, rd), cp) <= settings.tol
+        return (jnp.maximum(rp, cp) <= settings.tol) & (rd <= settings.dual_tol)
 
     def step(x, s, z):
         rd = H @ x + f + Cs.T @ z
@@ -322,11 +323,6 @@ def _ipm_forward(H, f, C, d, warm_x, settings: QPSettings):
         def newton(r3):  # z ds + s dz = r3
             rhs = -rd - Cs.T @ (r3 / s + w * rp)
             dx = _fsolve(F, rhs, ls)
-            for _ in range(settings.refine):
-                # iterative refinement on the unreduced dual row H dx + C^T dz = -rd, whose
-                # residual is far more accurate than that of the ill-conditioned reduced system
-                dz = r3 / s + w * (rp + Cs @ dx)
-                dx = dx - _fsolve(F, H @ dx + Cs.T @ dz + rd, ls)
             Cdx = Cs @ dx
             ds_ = -rp - Cdx
             dz = r3 / s + w * (rp + Cdx)

@@ -2,7 +2,9 @@
 from ``cfg.scene`` and ``cfg.scene.random`` with array ops only (no Python loop over obstacles or
 candidates), so ``sample_scenes(key, cfg, 4096)`` is one vmapped call, deterministic for a key.
 
-Design (all uniform draws are independent, from sub-keys of ``key``):
+Design (every random number below is a slice of ONE ``jax.random.uniform(key, ...)`` draw per
+scene; normals come from it through the inverse normal CDF. Each separate RNG call site costs
+seconds of XLA compile time on CPU, one call keeps ``sample_scenes`` compiling in a few seconds):
 
 1. **Target** (eq. 48 points, and the configured motion). One rigid planar motion T is drawn: a yaw
    ``dpsi ~ U(+-target_yaw_jitter)`` about the vertical axis through the target centroid, then a
@@ -30,8 +32,10 @@ Design (all uniform draws are independent, from sub-keys of ``key``):
    ``point_gimbal_at_target``; otherwise the configured pan/tilt) plus N(0, pointing_jitter^2) noise
    on pan and tilt, clipped to the gimbal limits. A candidate is *usable* when all four target
    points are in front of the camera and inside the FOV box [border, size - border] of eq. 40, and
-   its base is not in collision (``distance_to_obstacles > safety_radius``). The first usable
-   candidate is kept (candidate 0 if none); ``valid`` = at least one candidate is usable.
+   its base keeps the same free radius as start0 and the goal
+   (``distance_to_obstacles >= safety_radius + start_clearance``, so in particular it is not in
+   collision). The first usable candidate is kept (candidate 0 if none); ``valid`` = at least one
+   candidate is usable.
 """
 
 from __future__ import annotations
@@ -47,17 +51,6 @@ from .config import Config
 from .scene import Scene, desired_features, point_gimbal, scene_from_config
 
 OBSTACLE_TRIES = 4  # draws per obstacle slot before the slot is left empty
-
-
-@partial(jax.jit, static_argnums=(0, 1))
-def _fixed_scene_jit(cfg: Config, dtype) -> Scene:
-    return scene_from_config(cfg, dtype)
-
-
-def _fixed_scene(cfg: Config, dtype) -> Scene:
-    """The key-independent fixed scene, evaluated to constants even inside a trace."""
-    with jax.ensure_compile_time_eval():
-        return _fixed_scene_jit(cfg, dtype)
 
 
 def _rot2(a: Array) -> Array:
@@ -80,18 +73,22 @@ def _compact(mask: Array, *arrays: Array) -> tuple[Array, ...]:
     return (mask[order],) + tuple(a[order] for a in arrays)
 
 
-def _draw_obstacles(key: Array, cfg: Config, start0: Array, goal: Array, dtype):
-    """Padded circle and polygon arrays and masks (step 3 of the module docstring)."""
+def _num_obstacle_draws(cfg: Config) -> int:
+    return 1 + cfg.scene.max_obstacles * (1 + 6 * OBSTACLE_TRIES)
+
+
+def _draw_obstacles(u: Array, cfg: Config, start0: Array, goal: Array):
+    """Padded circle and polygon arrays and masks (step 3 of the module docstring) from the
+    uniforms ``u`` in [0, 1) of shape (``_num_obstacle_draws(cfg)``,)."""
     sc, rc = cfg.scene, cfg.scene.random
     M, V, T = sc.max_obstacles, sc.max_vertices, OBSTACLE_TRIES
-    k_n, k_draw = jax.random.split(key)
-    n = jax.random.randint(k_n, (), rc.num_obstacles_min, rc.num_obstacles_max + 1)
+    dtype = u.dtype
+    lo_n, hi_n = rc.num_obstacles_min, rc.num_obstacles_max
+    n = jnp.minimum(lo_n + jnp.floor(u[0] * (hi_n - lo_n + 1)), hi_n)  # uniform on {lo..hi}
     active = jnp.arange(M) < n  # (M,)
-    # one uniform draw for everything (fewer RNG calls compile faster): per slot a box/circle coin,
-    # per slot and proposal: along, lateral, radius, 2 box sides, box yaw
-    u_box = jax.random.uniform(k_draw, (M, 1 + 6 * T), dtype)
-    is_box = u_box[:, 0] < rc.box_fraction
-    u = u_box[:, 1:].reshape(M, T, 6)
+    u_slot = u[1:].reshape(M, 1 + 6 * T)
+    is_box = u_slot[:, 0] < rc.box_fraction  # per slot a box/circle coin
+    u = u_slot[:, 1:].reshape(M, T, 6)  # per proposal: along, lateral, radius, 2 box sides, yaw
     lerp = lambda w, lo, hi: lo + (hi - lo) * w  # noqa: E731
     f = lerp(u[..., 0], rc.along_min, rc.along_max)
     lat = lerp(u[..., 1], -rc.lateral_spread, rc.lateral_spread)
@@ -129,11 +126,16 @@ def sample_scene(key: Array, cfg: Config, dtype=jnp.float32) -> Scene:
     sc, rc = cfg.scene, cfg.scene.random
     if sc.max_vertices < 4 and rc.box_fraction > 0 and rc.num_obstacles_max > 0:
         raise ValueError(f"scene.max_vertices = {sc.max_vertices} cannot hold a box (4 corners)")
-    fixed = _fixed_scene(cfg, jnp.dtype(dtype))
-    k_target, k_obs, k_start, k_noise = jax.random.split(key, 4)
+    fixed = scene_from_config(cfg, dtype)  # key-independent (XLA folds it once, not per scene)
+    # all randomness: one uniform draw, sliced (see the module docstring)
+    C = rc.candidates
+    n_obs = _num_obstacle_draws(cfg)
+    u_all = jax.random.uniform(key, (3 + n_obs + 5 * C,), dtype)
+    u_t = 2.0 * u_all[:3] - 1.0
+    u_obs = u_all[3 : 3 + n_obs]
+    u_c = u_all[3 + n_obs :].reshape(C, 5)
 
     # 1. target: rigid planar motion T about the centroid's vertical axis
-    u_t = jax.random.uniform(k_target, (3,), dtype, minval=-1.0, maxval=1.0)
     dpsi = rc.target_yaw_jitter * u_t[0]
     dxy = rc.target_xy_jitter * u_t[1:]
     R = _rot2(dpsi)
@@ -157,7 +159,7 @@ def sample_scene(key: Array, cfg: Config, dtype=jnp.float32) -> Scene:
 
     # 3. obstacles along start0 -> goal
     start0 = move_state(jnp.asarray(sc.start_state, dtype))
-    circles, cmask, polys, pmask = _draw_obstacles(k_obs, cfg, start0[:2], goal, dtype)
+    circles, cmask, polys, pmask = _draw_obstacles(u_obs, cfg, start0[:2], goal)
     obstacles = Scene(
         circles=circles, circle_mask=cmask, polygons=polys, polygon_mask=pmask,
         target_points=P, target_velocity=rot_xy(fixed.target_velocity), waypoint_times=fixed.waypoint_times,
@@ -172,13 +174,13 @@ def sample_scene(key: Array, cfg: Config, dtype=jnp.float32) -> Scene:
     hi = jnp.asarray([cfg.robot.pan_max, cfg.robot.tilt_max], dtype)
     bord = cfg.camera.border_px
 
-    C = rc.candidates
-    u_c = jax.random.uniform(k_start, (C, 3), dtype, minval=-1.0, maxval=1.0)
-    n_c = jax.random.normal(k_noise, (C, 2), dtype)
+    eps = jnp.finfo(dtype).eps
 
-    def candidate(u, noise):
-        xy = start0[:2] + rc.start_xy_jitter * u[:2]
-        th = start0[2] + rc.start_heading_jitter * u[2]
+    def candidate(u):
+        jitter = 2.0 * u[:3] - 1.0  # U(-1, 1): dx, dy, dtheta
+        noise = jax.scipy.special.ndtri(jnp.clip(u[3:], eps, 1.0 - eps))  # N(0, 1) pan, tilt
+        xy = start0[:2] + rc.start_xy_jitter * jitter[:2]
+        th = start0[2] + rc.start_heading_jitter * jitter[2]
         x = jnp.concatenate([xy, th[None], start0[3:]])
         if sc.point_gimbal_at_target:
             x = point_gimbal(cfg, x, P)
@@ -189,10 +191,10 @@ def sample_scene(key: Array, cfg: Config, dtype=jnp.float32) -> Scene:
         in_box = (uv[:, 0] >= bord) & (uv[:, 0] <= cfg.camera.width - bord)
         in_box &= (uv[:, 1] >= bord) & (uv[:, 1] <= cfg.camera.height - bord)
         seen = jnp.all(proj.in_front & in_box)
-        free = lidar.distance_to_obstacles(obstacles, xy) > cfg.robot.safety_radius
+        free = lidar.distance_to_obstacles(obstacles, xy) >= cfg.robot.safety_radius + rc.start_clearance
         return x, seen & free
 
-    states, usable = jax.vmap(candidate)(u_c, n_c)
+    states, usable = jax.vmap(candidate)(u_c)
     start = states[jnp.argmax(usable)]
     return obstacles.replace(start_state=start, valid=jnp.any(usable))
 

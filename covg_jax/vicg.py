@@ -11,9 +11,13 @@ Decisions where the paper only names a quantity (docs/controller.md repeats them
   smooth left/right split around beta = 0 (width ``center_ramp_deg``), so a point crossing the
   heading moves continuously from one side to the other, and a longitudinal window (1 up to s_v,
   0 beyond 2 s_v). f_2(beta) = f_1(-beta) exactly, so mirrored scenes give F_net = 0.
-* Aggregation: Psi_side = Psi_max * tanh(sum_j f_side,j Psi_j dbeta / Psi_max), where dbeta is the
-  beam spacing (rad): the sum approximates an integral over bearing, so the result does not scale
-  with the number of beams, and is bounded by Psi_max (the paper's "bounded, dimensionless").
+* Per-point influence (eq. 29) with its exponent capped: Psi_j = exp(min(k_p rho_j / (d_j^2 + eps),
+  exp_cap)). Uncapped, a point near the heading ray reaches exp(9) and more, and any saturating
+  aggregate of such numbers is equal on both sides of a wall dead ahead (F_net = 0 exactly: the
+  robot drives into the wall). The cap keeps the asymmetric part of the scene visible.
+* Aggregation: Psi_side = sum_j f_side,j Psi_j dbeta / (2 sector), with dbeta the beam spacing
+  (rad): the mean influence over the forward sector's bearings. It does not scale with the number
+  of beams, is dimensionless and bounded by exp(exp_cap) (the paper's "bounded").
 * Sign convention: left = +y of the base = positive bearing. An obstacle on the left gives
   Psi_1 > Psi_2, hence F_net > 0 by eq. 33 as printed; since the robot must turn away (to the
   right, negative yaw), the corrective heading is delta_oa = -atan(F_net / s_v). Eq. 34 as printed
@@ -79,12 +83,12 @@ def influences(points: Array, mask: Array, safety_radius: float, beam_spacing: f
     l = jnp.where(mask, points[:, 1], 0.0)
     f1, f2 = activations(t, l, cfg)
     rho = (safety_radius + cfg.obstacle_point_radius) - jnp.abs(l)  # eq. 28
-    expo = jnp.minimum(cfg.k_p * rho / (l * l + cfg.eps), 30.0)  # capped: exp(30) already saturates
+    expo = jnp.minimum(cfg.k_p * rho / (l * l + cfg.eps), cfg.exp_cap)
     psi = jnp.exp(expo)  # eq. 29 without the activation
     psi = jnp.where(mask, psi, 0.0)
-    pmax = cfg.influence_max
-    psi_l = pmax * jnp.tanh(jnp.sum(f1 * psi) * beam_spacing / pmax)
-    psi_r = pmax * jnp.tanh(jnp.sum(f2 * psi) * beam_spacing / pmax)
+    norm = beam_spacing / (2.0 * jnp.deg2rad(cfg.sector_deg))
+    psi_l = jnp.sum(f1 * psi) * norm
+    psi_r = jnp.sum(f2 * psi) * norm
     return psi, psi_l, psi_r
 
 

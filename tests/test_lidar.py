@@ -361,12 +361,14 @@ def test_vmap_over_poses_and_jit():
     keys = jax.random.split(jax.random.key(0), 16)
     ncfg = config.LidarConfig(range_noise_std=0.02)
     batched = jax.jit(jax.vmap(lambda p, k: lidar.scan(sc, p, ncfg, k)))(poses, keys)
-    bc = jax.vmap(lambda s: clear(s))(batched)
+    clear_jit = jax.jit(clear)
+    bc = jax.jit(jax.vmap(clear))(batched)
     for i in range(16):
         one = scan_jit(sc, poses[i], ncfg, keys[i])
         np.testing.assert_allclose(batched.ranges[i], one.ranges, atol=1e-12)
         np.testing.assert_array_equal(batched.hit[i], one.hit)
-        assert float(bc.d_min[i]) == pytest.approx(float(clear(one).d_min), abs=1e-12)
+        assert float(bc.d_min[i]) == pytest.approx(float(clear_jit(one).d_min), abs=1e-12)
+        assert float(bc.m_c[i]) == pytest.approx(float(clear_jit(one).m_c), abs=1e-12)
 
 
 def test_float32_scan():
