@@ -17,7 +17,7 @@ robot:                      # ours: a four-wheeled differential-drive base with 
   pan_offset: [0.10, 0.0, 0.50]
   tilt_offset: [0.0, 0.0, 0.06]
   camera_offset: [0.05, 0.0, 0.02]
-  v_min: -0.2
+  v_min: 0.0               # the lidar looks forward only: no reversing
   v_max: 0.6
   omega_max: 1.0
   pan_rate_max: 1.5
@@ -102,11 +102,12 @@ controller:
     eps: 0.05
     sector_deg: 70.0
     sector_ramp_deg: 15.0
-    kappa_m: 2.0
-    kappa_f: 2.0
+    kappa_m: 1.0
+    kappa_f: 4.0
     exp_cap: 2.0
     obstacle_point_radius: 0.05
     center_ramp_deg: 2.0
+    gate_nominal: true
   adp:
     gamma: 0.98             # paper
     alpha_td: 0.01          # paper

@@ -18,7 +18,7 @@ robot:                      # ours: a small differential-drive base with a pan-t
   pan_offset: [0.10, 0.0, 0.45]     # pan axis origin in the base frame
   tilt_offset: [0.0, 0.0, 0.05]     # tilt axis origin in the pan frame
   camera_offset: [0.04, 0.0, 0.02]  # optical centre in the tilt frame
-  v_min: -0.2
+  v_min: 0.0               # the lidar looks forward only: no reversing
   v_max: 0.8
   omega_max: 1.0
   pan_rate_max: 1.5
@@ -62,7 +62,7 @@ scene:
     - {kind: box, center: [8.4, 1.3], size: [1.0, 0.25], yaw: 0.0}     # U: lower arm
     - {kind: box, center: [8.4, 2.7], size: [1.0, 0.25], yaw: 0.0}     # U: upper arm
     - {kind: circle, center: [10.6, 5.4], radius: 0.35}                # post north of the route
-    - {kind: circle, center: [12.4, 3.0], radius: 0.3}                 # post near the start
+    - {kind: circle, center: [11.0, 0.2], radius: 0.3}                 # post near the start
   motion:                   # static target
     velocity: [0.0, 0.0, 0.0]
   random:                   # sweeps: obstacles between start and goal, jittered poses
@@ -109,11 +109,12 @@ controller:
     eps: 0.05
     sector_deg: 70.0
     sector_ramp_deg: 15.0
-    kappa_m: 2.0
-    kappa_f: 2.0
+    kappa_m: 1.0
+    kappa_f: 4.0
     exp_cap: 2.0
     obstacle_point_radius: 0.05
     center_ramp_deg: 2.0
+    gate_nominal: true
   adp:
     gamma: 0.98
     alpha_td: 0.01

@@ -89,7 +89,7 @@ class RobotConfig:
     pan_offset: tuple[float, float, float] = _f(length=3)
     tilt_offset: tuple[float, float, float] = _f((0.0, 0.0, 0.0), length=3)
     camera_offset: tuple[float, float, float] = _f((0.0, 0.0, 0.0), length=3)
-    v_min: float = _f(-0.2)
+    v_min: float = _f(0.0)
     v_max: float = _f(0.8)
     omega_max: float = _f(1.0, gt=0.0)
     pan_rate_max: float = _f(1.5, gt=0.0)
@@ -275,11 +275,12 @@ class VICGConfig:
     eps: float = _f(0.05, gt=0.0)  # (eq. 29)
     sector_deg: float = _f(70.0, gt=0.0, le=180.0)  # half-angle of the forward sector
     sector_ramp_deg: float = _f(15.0, gt=0.0)  # width of the smooth activation ramp (eq. 27)
-    kappa_m: float = _f(2.0, gt=0.0)  # filter pull toward the target azimuth (eq. 35), 1/s
-    kappa_f: float = _f(2.0, gt=0.0)  # filter gain on the avoidance heading (eq. 35), 1/s
+    kappa_m: float = _f(1.0, gt=0.0)  # filter pull toward the target azimuth (eq. 35), 1/s
+    kappa_f: float = _f(4.0, gt=0.0)  # filter gain on the avoidance heading (eq. 35), 1/s
     exp_cap: float = _f(2.0, gt=0.0)  # Psi_j = exp(min(k_p rho/(d^2+eps), exp_cap)) (eq. 29), so Psi <= e^cap
     obstacle_point_radius: float = _f(0.05, ge=0.0)  # r_obs of one lidar point (eq. 28), m
     center_ramp_deg: float = _f(2.0, gt=0.0)  # smooth left/right split around bearing 0
+    gate_nominal: bool = True  # scale the target pull of eq. 35 by a smooth step of m_c (vicg.py)
 
     def _check(self, path: str) -> None:
         if self.sector_ramp_deg >= self.sector_deg:

@@ -207,7 +207,9 @@ def step(
     centroid = jnp.stack([jnp.sum(xn * wv) / nvis, jnp.sum(yn * wv) / nvis])
     theta_t = vicg.target_azimuth(wRc, centroid)
     theta_t = jnp.where(any_visible, theta_t, x[2] + x[3])  # no feature: keep looking where the camera looks
-    g = vicg.vicg_step(scan.points, scan.hit, x[2], theta_t, cstate.delta_filtered, dt, cfg.robot.safety_radius, beam_spacing(cfg), c.vicg)
+    g = vicg.vicg_step(
+        scan.points, scan.hit, x[2], theta_t, cstate.delta_filtered, dt, cfg.robot.safety_radius, beam_spacing(cfg), c.vicg, clr.m_c
+    )
     q_theta_on = c.q_theta
 
     # 6. QP

@@ -429,23 +429,37 @@ _FORWARD = {"ipm": _ipm_forward, "qpax": _qpax_forward, "jaxopt_osqp": _jaxopt_r
 # implicit-KKT reverse mode
 
 
-def _kkt_vjp(H, C, d, x, s, z, gx, gs, gz, kind):
+def _kkt_vjp(H, C, d, x, s, z, gx, gs, gz, kind, n_al: int = 3):
+    """VJP of (x, s, z) by implicit differentiation of the KKT conditions (see module docstring).
+
+    Rows are equilibrated; rows whose weight w = z/s exceeds w_cap = (1 + max diag H)/sqrt(eps)
+    are treated as active equalities C_i v = g_z,i, solved by a few augmented-Lagrangian passes
+    on the capped matrix K = H + C^T diag(min(w, w_cap)) C -- the weights of an interior point
+    solution reach 1e14 and more, and K with those is too ill-conditioned for accurate gradients.
+    """
     dtype = H.dtype
     n = H.shape[0]
-    # slack cotangent: s = d - C x at the solution
-    gx = gx - C.T @ gs
+    gx = gx - C.T @ gs  # slack cotangent: s = d - C x at the solution
     tiny = jnp.finfo(dtype).tiny ** 0.5
-    wmax = 1.0 / jnp.finfo(dtype).eps ** 1.5  # 1e24 (f64), 5e10 (f32): active rows ~ equality
-    w = jnp.clip(jnp.maximum(z, 0.0) / jnp.maximum(s, tiny), 0.0, wmax)
-    reg = jnp.finfo(dtype).eps * (1.0 + jnp.max(jnp.abs(jnp.diag(H))))
-    # equilibrate rows so that the big weights do not meet badly scaled rows
     rn = _row_norms(C)
     Cn = C / rn[:, None]
-    wn = w * rn * rn
-    K = H + (Cn.T * wn) @ Cn + reg * jnp.eye(n, dtype=dtype)
+    hscale = 1.0 + jnp.max(jnp.abs(jnp.diag(H)))
+    wcap = hscale / jnp.sqrt(jnp.finfo(dtype).eps)
+    w = jnp.maximum(z, 0.0) / jnp.maximum(s, tiny)
+    wn = w * rn * rn  # weight of the equilibrated row
+    act = wn >= wcap
+    we = jnp.minimum(wn, wcap)
+    gzn = gz / rn
+    reg = jnp.finfo(dtype).eps * hscale
+    K = H + (Cn.T * we) @ Cn + reg * jnp.eye(n, dtype=dtype)
     F = _factor(K, kind)
-    v = _fsolve(F, gx + C.T @ (w * gz), kind)
-    u = w * (C @ v - gz)
+    rhs0 = gx + Cn.T @ (we * gzn)
+    lam = jnp.zeros_like(z)
+    for _ in range(n_al):
+        v = _fsolve(F, rhs0 - Cn.T @ lam, kind)
+        lam = jnp.where(act, lam + wcap * (Cn @ v - gzn), 0.0)
+    un = jnp.where(act, lam, we * (Cn @ v - gzn))
+    u = un / rn
     dH = -0.5 * (jnp.outer(v, x) + jnp.outer(x, v))
     df = -v
     dC = -(jnp.outer(z, v) + jnp.outer(u, x)) - jnp.outer(gs, x)

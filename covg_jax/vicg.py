@@ -18,6 +18,12 @@ Decisions where the paper only names a quantity (docs/controller.md repeats them
 * Aggregation: Psi_side = sum_j f_side,j Psi_j dbeta / (2 sector), with dbeta the beam spacing
   (rad): the mean influence over the forward sector's bearings. It does not scale with the number
   of beams, is dimensionless and bounded by exp(exp_cap) (the paper's "bounded").
+* Gated target pull (``gate_nominal``, our addition): in eq. 35 the pull toward the target azimuth
+  is multiplied by g = f(m_c; 0, s_v), a smooth step of the corridor margin (eq. 10): 0 when the
+  corridor ahead is blocked, 1 when it is free for at least s_v. Without it, a target right behind
+  an obstacle balances the bounded avoidance heading (delta_f -> delta_nom + (kappa_f/kappa_m)
+  delta_oa = 0) and the robot creeps into the obstacle; with it, delta_f relaxes to
+  (kappa_f/kappa_m) delta_oa while the way ahead is blocked. g = 1 recovers eq. 35.
 * Sign convention: left = +y of the base = positive bearing. An obstacle on the left gives
   Psi_1 > Psi_2, hence F_net > 0 by eq. 33 as printed; since the robot must turn away (to the
   right, negative yaw), the corrective heading is delta_oa = -atan(F_net / s_v). Eq. 34 as printed
@@ -102,6 +108,7 @@ def vicg_step(
     safety_radius: float,
     beam_spacing: float,
     cfg: VICGConfig,
+    corridor_margin: Array | None = None,
 ) -> VICGOutput:
     """One VICG update: influences -> F_net (eq. 33) -> delta_oa (eq. 34) -> filter (eq. 35) ->
     theta_ref (eq. 36). ``points`` (B, 2) are lidar points in the base frame with ``mask`` (B,)."""
@@ -110,7 +117,10 @@ def vicg_step(
     f_net = cfg.k_vicg * (psi_l - psi_r)
     delta_oa = -jnp.arctan(f_net / cfg.s_v)
     delta_nom = wrap(theta_target - theta)
-    new = (1.0 - cfg.kappa_m * dt) * delta_filtered + cfg.kappa_f * dt * delta_oa + cfg.kappa_m * dt * delta_nom
+    gate = 1.0
+    if cfg.gate_nominal and corridor_margin is not None:
+        gate = smooth_step(corridor_margin, 0.0, cfg.s_v)
+    new = (1.0 - cfg.kappa_m * dt) * delta_filtered + cfg.kappa_f * dt * delta_oa + gate * cfg.kappa_m * dt * delta_nom
     new = wrap(new)
     return VICGOutput(
         psi_left=psi_l,
