@@ -117,9 +117,10 @@ controller:
     enabled: true
   qp:
     backend: ipm
-    max_iter: 25
-    tol: 1.0e-8
-    fov_slack_weight: 10000.0
+    max_iter: 30
+    tol: 1.0e-11
+    fov_slack_weight: 10.0
+    fov_slack_linear: 500.0
   depth:
     z_init: 2.0
     z_min: 0.2

@@ -302,9 +302,10 @@ class ADPConfig:
 @dataclass(frozen=True)
 class QPConfig:
     backend: str = _f("ipm", choices=("ipm", "qpax", "jaxopt_osqp"))
-    max_iter: int = _f(25, ge=1)
-    tol: float = _f(1e-8, gt=0.0)
-    fov_slack_weight: float = _f(1e4, gt=0.0)
+    max_iter: int = _f(30, ge=1)
+    tol: float = _f(1e-11, gt=0.0)  # float64; float32 uses max(tol, 1e3 eps) (controller.qp_settings)
+    fov_slack_weight: float = _f(10.0, gt=0.0)  # quadratic weight of the soft-row slacks (mpc.py)
+    fov_slack_linear: float = _f(500.0, ge=0.0)  # linear (exact-penalty) weight of the slacks
 
 
 @dataclass(frozen=True)

@@ -133,9 +133,11 @@ def init_state(cfg: Config, params: ControllerParams, obs: Observation | None = 
     )
 
 
-def qp_settings(cfg: Config) -> qp.QPSettings:
+def qp_settings(cfg: Config, dtype=jnp.float64) -> qp.QPSettings:
+    """QP settings from the config; the tolerance is floored at 1e3 eps of ``dtype``."""
     q = cfg.controller.qp
-    return qp.QPSettings(backend=q.backend, max_iter=q.max_iter, tol=q.tol)
+    tol = max(q.tol, 1e3 * float(jnp.finfo(dtype).eps))
+    return qp.QPSettings(backend=q.backend, max_iter=q.max_iter, tol=tol)
 
 
 def td_settings(cfg: Config) -> adp.TDSettings:
@@ -148,15 +150,39 @@ def beam_spacing(cfg: Config) -> float:
     return math.radians(cfg.lidar.fov_deg) / max(n - 1, 1)
 
 
-def step(
+@struct.dataclass
+class Prepared:
+    """Everything a step computes before the QP solve (sense, learn, guide, assemble)."""
+
+    x: Array
+    s: Array
+    visible: Array
+    any_visible: Array
+    state_ok: Array
+    finite_px: Array
+    lidar_bad: Array
+    depth: depth.DepthEstimate
+    A0: Array
+    clearance: lidar.Clearance
+    margins: Array
+    kappa: Array
+    e: Array
+    critic: adp.CriticParams
+    td_delta: Array
+    guidance: vicg.VICGOutput
+    U_bar: Array
+    problem: mpc.QPProblem
+
+
+def prepare(
     cfg: Config,
     params: ControllerParams,
     cstate: ControllerState,
     obs: Observation,
     s_star: Array,
     Z_star: Array | None = None,
-) -> tuple[Array, ControllerState, StepInfo]:
-    """One CoVG-MPC control step. ``cfg`` is static (use ``functools.partial`` or a closure)."""
+) -> Prepared:
+    """Steps 1-5 of the loop and the QP assembly of step 6 (see the module docstring)."""
     c = cfg.controller
     dt = cfg.sim.dt
     dtype = obs.s.dtype
@@ -164,7 +190,6 @@ def step(
     geom = kin.Geometry.from_config(cfg.robot, dtype)
     limits = kin.Limits.from_config(cfg.robot, dtype)
     ps = c.pixel_scale
-
     # 1. sanitise
     uv = obs.s.reshape(4, 2)
     finite_px = jnp.all(jnp.isfinite(uv), axis=1)
@@ -195,8 +220,15 @@ def step(
     # 4. TD on the previous transition
     tds = td_settings(cfg)
     learn = cstate.has_prev & c.adp.enabled & (c.adp.alpha_td > 0)
-    critic_new, td_delta, _ = adp.td_update(cstate.critic, cstate.e_prev, cstate.kappa_prev, cstate.cost_prev, e, kappa, tds)
-    critic = jax.tree_util.tree_map(lambda a, b: jnp.where(learn, a, b), critic_new, cstate.critic)
+    # The TD step is a learning rule, not part of the differentiable policy: it runs on
+    # stop-gradient inputs and enters as a constant increment (d critic'/d critic = I), so
+    # gradients of a step w.r.t. the critic and the RBF map stay finite (eigh derivatives at
+    # repeated eigenvalues, e.g. P = I, are NaN).
+    sg = jax.lax.stop_gradient
+    critic_sg = sg(cstate.critic)
+    critic_new, td_delta, _ = adp.td_update(critic_sg, sg(cstate.e_prev), sg(cstate.kappa_prev), sg(cstate.cost_prev), sg(e), sg(kappa), tds)
+    increment = jax.tree_util.tree_map(lambda a, b: jnp.where(learn, a - b, 0.0), critic_new, critic_sg)
+    critic = jax.tree_util.tree_map(lambda a, d: a + d, cstate.critic, increment)
     P_track = adp.p_track(critic, kappa if c.adp.enabled else jnp.ones((), dtype))
 
     # 5. VICG
@@ -210,7 +242,6 @@ def step(
     g = vicg.vicg_step(
         scan.points, scan.hit, x[2], theta_t, cstate.delta_filtered, dt, cfg.robot.safety_radius, beam_spacing(cfg), c.vicg, clr.m_c
     )
-    q_theta_on = c.q_theta
 
     # 6. QP
     U_bar = jnp.where(cstate.plan_ok, jnp.concatenate([cstate.plan[1:], cstate.plan[-1:]], axis=0), jnp.zeros_like(cstate.plan))
@@ -218,15 +249,40 @@ def step(
     prob = mpc.assemble(
         cfg, K, geom, limits, x, s, Z, visible, s_star, g.theta_ref, cstate.u_last, U_bar, P_track, Z_star, corridor_margin=clr.m_c
     )
+    return Prepared(
+        x=x, s=s, visible=visible, any_visible=any_visible, state_ok=state_ok, finite_px=finite_px, lidar_bad=lidar_bad,
+        depth=est, A0=A0, clearance=clr, margins=m, kappa=kappa, e=e, critic=critic, td_delta=td_delta, guidance=g,
+        U_bar=U_bar, problem=prob,
+    )
+
+
+def step(
+    cfg: Config,
+    params: ControllerParams,
+    cstate: ControllerState,
+    obs: Observation,
+    s_star: Array,
+    Z_star: Array | None = None,
+) -> tuple[Array, ControllerState, StepInfo]:
+    """One CoVG-MPC control step. ``cfg`` is static (use ``functools.partial`` or a closure)."""
+    c = cfg.controller
+    dt = cfg.sim.dt
+    dtype = obs.s.dtype
+    K = camera.Intrinsics.from_config(cfg.camera, dtype)
+    limits = kin.Limits.from_config(cfg.robot, dtype)
+    pre = prepare(cfg, params, cstate, obs, s_star, Z_star)
+    x, s, visible, any_visible, e, g, U_bar, prob = pre.x, pre.s, pre.visible, pre.any_visible, pre.e, pre.guidance, pre.U_bar, pre.problem
+    state_ok = pre.state_ok
+
     warm = jnp.concatenate([U_bar.reshape(-1), jnp.zeros(c.horizon, dtype)])
-    sol = qp.solve(prob.H, prob.f, prob.C, prob.d, qp_settings(cfg), warm_x=warm)
+    sol = qp.solve(prob.H, prob.f, prob.C, prob.d, qp_settings(cfg, dtype), warm_x=warm)
     plan = sol.x[: 4 * c.horizon].reshape(c.horizon, 4)
     qp_failed = (sol.status >= qp.INFEASIBLE) | ~jnp.all(jnp.isfinite(plan))
     obs_bad = ~state_ok | ~any_visible
 
     # 7. act, or fall back
     w = allocation.feature_metric(K, s, visible, jnp.asarray(c.q_track, dtype), cfg.camera.border_px, c.border_band_px, c.border_gain, c.unreliable_weight)
-    ppc = allocation.posture_priority(A0, w, -c.gain_k * (s - s_star), c.lambda_g, c.lambda_b)
+    ppc = allocation.posture_priority(pre.A0, w, -c.gain_k * (s - s_star), c.lambda_g, c.lambda_b)
     stop_and_track = jnp.concatenate([jnp.zeros(2, dtype), jnp.where(any_visible, ppc.u_g, 0.0)])
     fallback_u = jnp.where(cstate.plan_ok, U_bar[0], stop_and_track)
     fallback = qp_failed | obs_bad
@@ -235,21 +291,21 @@ def step(
     u = kin.saturate_input(u_cmd, cstate.u_last, limits, dt)
 
     # stage cost for TD (eq. 47), consistent with the MPC stage cost
-    stage = e @ (w * e) + u @ (jnp.asarray(c.r, dtype) * u) + q_theta_on * vicg.wrap(x[2] - g.theta_ref) ** 2
+    stage = e @ (w * e) + u @ (jnp.asarray(c.r, dtype) * u) + c.q_theta * vicg.wrap(x[2] - g.theta_ref) ** 2
 
     flags = (
         qp_failed.astype(jnp.int32) * FLAG_QP_FAILED
         + fallback.astype(jnp.int32) * FLAG_FALLBACK
-        + jnp.any(~finite_px).astype(jnp.int32) * FLAG_BAD_PIXELS
-        + lidar_bad.astype(jnp.int32) * FLAG_BAD_LIDAR
+        + jnp.any(~pre.finite_px).astype(jnp.int32) * FLAG_BAD_PIXELS
+        + pre.lidar_bad.astype(jnp.int32) * FLAG_BAD_LIDAR
         + (~state_ok).astype(jnp.int32) * FLAG_BAD_STATE
         + (~any_visible).astype(jnp.int32) * FLAG_NO_FEATURES
     )
     new_plan = jnp.where(fallback, U_bar, plan)
     new_state = ControllerState(
-        critic=critic,
+        critic=pre.critic,
         delta_filtered=g.delta_filtered,
-        depth=est,
+        depth=pre.depth,
         u_last=u,
         plan=new_plan,
         plan_ok=~fallback,
@@ -257,7 +313,7 @@ def step(
         visible_prev=visible,
         state_prev=x,
         e_prev=e,
-        kappa_prev=kappa,
+        kappa_prev=pre.kappa,
         cost_prev=stage,
         has_prev=jnp.asarray(True),
         step=cstate.step + 1,
@@ -268,15 +324,15 @@ def step(
         qp_violation=sol.primal_violation,
         fallback=fallback,
         flags=flags,
-        kappa=kappa,
-        margins=m,
+        kappa=pre.kappa,
+        margins=pre.margins,
         theta_ref=g.theta_ref,
         delta_oa=g.delta_oa,
         f_net=g.f_net,
-        d_min=clr.d_min,
-        m_c=clr.m_c,
-        td_delta=td_delta,
-        depth=Z,
+        d_min=pre.clearance.d_min,
+        m_c=pre.clearance.m_c,
+        td_delta=pre.td_delta,
+        depth=pre.depth.Z,
         stage_cost=stage,
         plan=plan,
     )

@@ -23,7 +23,9 @@ Costs (feature errors in units of ``pixel_scale`` pixels: e~ = e / pixel_scale):
 * effort u_i^T R u_i and rate (u_i - u_{i-1})^T S (u_i - u_{i-1}) with u_{-1} the last applied
   input (D and d_0 of eq. 42).
 * terminal (eq. 38): e~_{k+H|k}^T P_track(kappa) e~_{k+H|k}.
-* slack: w_q sigma_i^2 + w_l sigma_i (w_q = fov_slack_weight, w_l = 0.05 fov_slack_weight).
+* slack: w_q sigma_i^2 + w_l sigma_i (w_q = ``qp.fov_slack_weight``, w_l = ``qp.fov_slack_linear``).
+  The linear term is an exact penalty (no violation while a row's multiplier stays below w_l);
+  a small w_q keeps the Hessian well conditioned (1e4 gave cond(H) ~ 1e5 and 1e-3 solution errors).
 
 The Hessian is 2 * (sum of the quadratic forms above): positive definite because R > 0 and the
 slack weight is > 0.
@@ -201,7 +203,7 @@ def assemble(
     wq = c.qp.fov_slack_weight
     n = nU + Hh
     Hq = jnp.zeros((n, n), dtype).at[:nU, :nU].set(Q).at[nU:, nU:].set(wq * jnp.eye(Hh, dtype=dtype))
-    fq = jnp.concatenate([g, jnp.full((Hh,), 0.05 * wq, dtype)])
+    fq = jnp.concatenate([g, jnp.full((Hh,), c.qp.fov_slack_linear, dtype)])
     Hmat = 2.0 * Hq
     fvec = 2.0 * fq
 

@@ -1,6 +1,5 @@
 """Tests of covg_jax.adp: margins (eq. 43), RBF risk factor (eq. 44), critic (eq. 45-46),
 TD error (eq. 47) and the log-Euclidean TD update with its safeguards."""
-import math
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +30,7 @@ from covg_jax.adp import (
     td_update,
     value,
 )
-from covg_jax.spd import condition_number, expm_sym, is_spd
+from covg_jax.spd import condition_number, is_spd
 
 RNG = np.random.default_rng(1)
 W, H, B = 640.0, 480.0, 100.0

@@ -1,0 +1,157 @@
+"""QP-MPC assembly (eq. 37-42): agreement with an independent solver on assembled problems,
+gradients through the solver, and the jitted controller step on vmapped scenes."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import clarabel
+import pytest
+import scipy.sparse as sp
+
+from covg_jax import controller as ctl, kinematics as kin, mpc, qp, sim
+from covg_jax.config import replace, resolve_config
+from covg_jax.scene_sampler import sample_scenes
+
+CFG = replace(resolve_config("paper_sim"), **{"lidar.num_beams": 91})
+DT = jnp.float64
+LIM = kin.Limits.from_config(CFG.robot, DT)
+
+
+def _random_context(key, scene):
+    """A controller state and observation at a jittered pose of a random scene."""
+    k = jax.random.split(key, 6)
+    x = scene.start_state + jnp.array([0.3, 0.3, 0.2, 0.1, 0.05]) * jax.random.normal(k[0], (5,), DT)
+    obs, _ = sim.sense(CFG, scene, x, jnp.zeros((), DT), k[1])
+    params = ctl.init_params(CFG, DT)
+    cs = ctl.init_state(CFG, params, obs, DT)
+    u_last = jax.random.uniform(k[2], (4,), DT, LIM.u_min, LIM.u_max)
+    plan = jax.random.uniform(k[3], (CFG.controller.horizon, 4), DT, LIM.u_min, LIM.u_max)
+    Z = jax.random.uniform(k[4], (4,), DT, 2.0, 9.0)
+    cs = cs.replace(u_last=u_last, plan=plan, plan_ok=jnp.asarray(True), depth=cs.depth.replace(Z=Z),
+                    delta_filtered=0.3 * jax.random.normal(k[5], (), DT))
+    return params, cs, obs
+
+
+@functools.lru_cache(maxsize=1)
+def assembled_problems(n=1000):
+    scenes = sample_scenes(jax.random.PRNGKey(7), CFG, n, DT)
+    keys = jax.random.split(jax.random.PRNGKey(8), n)
+
+    @jax.jit
+    @jax.vmap
+    def build(key, scene):
+        params, cs, obs = _random_context(key, scene)
+        return ctl.prepare(CFG, params, cs, obs, scene.s_star, scene.Z_star).problem
+
+    return build(keys, scenes)
+
+
+def _reference(H, f, C, d):
+    """Clarabel (an independent interior-point solver), tightened tolerances; copies of the data."""
+    P = sp.csc_matrix(np.triu(np.array(H, copy=True)))
+    A = sp.csc_matrix(np.array(C, copy=True))
+    st = clarabel.DefaultSettings()
+    st.verbose = False
+    st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = 1e-11
+    sol = clarabel.DefaultSolver(P, np.array(f, copy=True), A, np.array(d, copy=True), [clarabel.NonnegativeConeT(len(d))], st).solve()
+    return np.asarray(sol.x), str(sol.status)
+
+
+def test_assembled_qps_agree_with_reference_solver():
+    probs = assembled_problems()
+    n = probs.H.shape[0]
+    assert n >= 1000
+    assert probs.C.shape[1:] == (mpc.num_rows(CFG.controller.horizon), 5 * CFG.controller.horizon)
+    # Hessian symmetric positive definite by construction
+    eig_min = np.linalg.eigvalsh(np.asarray(probs.H)).min(axis=1)
+    assert eig_min.min() > 0
+    sols = jax.jit(jax.vmap(lambda H, f, C, d: qp.solve(H, f, C, d, ctl.qp_settings(CFG, DT))))(probs.H, probs.f, probs.C, probs.d)
+    x = np.asarray(sols.x)
+    assert np.all(np.isfinite(x))
+    assert np.all(np.asarray(sols.status) <= qp.MAX_ITER)
+    viol = np.max(np.einsum("bmn,bn->bm", np.asarray(probs.C), x) - np.asarray(probs.d), axis=1)
+    assert viol.max() < 1e-6, viol.max()
+    errs, obj_gap = [], []
+    for i in range(n):
+        H, f, C, d = (np.asarray(a[i]) for a in (probs.H, probs.f, probs.C, probs.d))
+        xr, status = _reference(H, f, C, d)
+        assert status in ("Solved", "AlmostSolved"), status
+        errs.append(np.max(np.abs(x[i] - xr)) / (1.0 + np.max(np.abs(xr))))
+        ob = lambda z: 0.5 * z @ H @ z + f @ z  # noqa: E731
+        obj_gap.append(abs(ob(x[i]) - ob(xr)) / (1.0 + abs(ob(xr))))
+    # stated tolerance (docs/qp_solvers.md): with the default settings (tol 1e-11, 30 iterations)
+    # 1e-4 relative on the solution and 1e-7 on the objective
+    assert max(errs) < 1e-4, max(errs)
+    assert max(obj_gap) < 1e-7, max(obj_gap)
+
+
+def test_gradient_through_qp_matches_finite_differences():
+    scene = jax.tree_util.tree_map(lambda a: a[3], sample_scenes(jax.random.PRNGKey(1), CFG, 8, DT))
+    params, cs, obs = _random_context(jax.random.PRNGKey(2), scene)
+
+    tight = replace(CFG, **{"controller.qp.tol": 1e-14, "controller.qp.max_iter": 45})  # low FD noise
+
+    def first_input(weights, L_safe):
+        p = params.replace(rbf=params.rbf.replace(weights=weights))
+        c = cs.replace(critic=cs.critic.replace(L_safe=L_safe))
+        _, _, info = ctl.step(tight, p, c, obs, scene.s_star, scene.Z_star)
+        return info.plan[0, 0] + 0.5 * info.plan[0, 1] + 0.2 * info.plan[1, 2] + jnp.sum(info.plan[-1] ** 2)
+
+    w0, L0 = params.rbf.weights, cs.critic.L_safe
+    gw, gL = jax.jit(jax.grad(first_input, argnums=(0, 1)))(w0, L0)
+    f = jax.jit(first_input)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        dw = jnp.asarray(rng.normal(size=w0.shape))
+        dL = rng.normal(size=L0.shape)
+        dL = jnp.asarray(dL + dL.T)
+        h = 1e-4
+        fd = (f(w0 + h * dw, L0 + h * dL) - f(w0 - h * dw, L0 - h * dL)) / (2 * h)
+        an = jnp.sum(gw * dw) + jnp.sum(gL * dL)
+        np.testing.assert_allclose(an, fd, rtol=1e-4, atol=1e-7)
+
+
+def test_vmapped_jitted_rollout_inputs_finite_and_bounded():
+    scenes = sample_scenes(jax.random.PRNGKey(3), CFG, 16, DT)
+    params = ctl.init_params(CFG, DT)
+    keys = jax.random.split(jax.random.PRNGKey(4), 16)
+    traj, _ = jax.vmap(lambda sc, k: sim.rollout(CFG, params, sc, k, 25))(scenes, keys)
+    u = np.asarray(traj.u)
+    assert np.all(np.isfinite(u))
+    lo, hi = np.asarray(LIM.u_min), np.asarray(LIM.u_max)
+    assert np.all(u >= lo - 1e-12) and np.all(u <= hi + 1e-12)
+    du = np.abs(np.diff(np.concatenate([np.zeros((16, 1, 4)), u], axis=1), axis=1))
+    assert np.all(du <= np.asarray(LIM.du_max) * CFG.sim.dt + 1e-12)
+    assert np.all(np.asarray(traj.info.qp_status) <= qp.MAX_ITER)
+
+
+@pytest.mark.parametrize("variant", ["desired", "mean"])
+def test_interaction_variants_run(variant):
+    cfg = replace(CFG, **{"camera.interaction": variant})
+    scene = jax.tree_util.tree_map(lambda a: a[0], sample_scenes(jax.random.PRNGKey(5), cfg, 2, DT))
+    params, cs, obs = _random_context(jax.random.PRNGKey(6), scene)
+    u, _, info = jax.jit(lambda c, o: ctl.step(cfg, params, c, o, scene.s_star, scene.Z_star))(cs, obs)
+    assert np.all(np.isfinite(np.asarray(u))) and int(info.qp_status) <= qp.MAX_ITER
+
+
+def test_bad_observations_fall_back_to_safe_inputs():
+    scene = jax.tree_util.tree_map(lambda a: a[0], sample_scenes(jax.random.PRNGKey(5), CFG, 2, DT))
+    params, cs, obs = _random_context(jax.random.PRNGKey(6), scene)
+    step = jax.jit(lambda c, o: ctl.step(CFG, params, c, o, scene.s_star, scene.Z_star))
+    # NaN odometry: fallback, finite input within bounds
+    u, _, info = step(cs, obs.replace(state=obs.state.at[0].set(jnp.nan)))
+    assert bool(info.fallback) and int(info.flags) & ctl.FLAG_BAD_STATE
+    assert np.all(np.isfinite(np.asarray(u)))
+    # every pixel NaN: no features, the base stops (no previous plan)
+    u, _, info = step(cs.replace(plan_ok=jnp.asarray(False)), obs.replace(s=jnp.full(8, jnp.nan)))
+    assert int(info.flags) & ctl.FLAG_NO_FEATURES and int(info.flags) & ctl.FLAG_BAD_PIXELS
+    assert np.all(np.isfinite(np.asarray(u)))
+    assert abs(float(u[0])) <= abs(float(cs.u_last[0]))  # decelerating toward v = 0
+    # one NaN pixel and NaN lidar beams: still a solved step, those inputs masked
+    bad_scan = obs.lidar.replace(ranges=obs.lidar.ranges.at[5].set(jnp.nan), points=obs.lidar.points.at[5].set(jnp.nan))
+    u, _, info = step(cs, obs.replace(s=obs.s.at[3].set(jnp.inf), lidar=bad_scan))
+    assert not bool(info.fallback)
+    assert int(info.flags) & ctl.FLAG_BAD_PIXELS and int(info.flags) & ctl.FLAG_BAD_LIDAR
+    assert np.all(np.isfinite(np.asarray(u))) and np.all(np.isfinite(np.asarray(info.plan)))
