@@ -1,0 +1,84 @@
+"""Latency of one jitted CoVG-MPC controller step (one scene), float64 and float32, and the QP's
+share of it (paper A: the loop budget is 20 ms at 50 Hz; our goal is a median <= 1 ms).
+
+    python experiments/bench_step.py [--config paper_sim] [--repeats 300] [--backend ipm]
+
+Prints a table, then as its last line one JSON object with the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+from covg_jax import controller as ctl, qp, sim  # noqa: E402
+from covg_jax.config import replace, resolve_config  # noqa: E402
+from covg_jax.scene import scene_from_config  # noqa: E402
+
+
+def median_ms(fn, args, repeats):
+    jax.block_until_ready(fn(*args))  # compile + warm
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times)), 1e3 * float(np.percentile(times, 99))
+
+
+def bench(cfg, dtype, repeats):
+    scene = scene_from_config(cfg, dtype)
+    params = ctl.init_params(cfg, dtype)
+    obs, _ = sim.sense(cfg, scene, scene.start_state, jnp.zeros((), dtype), jax.random.PRNGKey(0))
+    cs = ctl.init_state(cfg, params, obs, dtype)
+    # one step first so that the state has a previous transition (TD and depth run)
+    step = jax.jit(lambda p, c, o: ctl.step(cfg, p, c, o, scene.s_star, scene.Z_star))
+    _, cs, _ = step(params, cs, obs)
+    step_ms, step_p99 = median_ms(step, (params, cs, obs), repeats)
+    prep = jax.jit(lambda p, c, o: ctl.prepare(cfg, p, c, o, scene.s_star, scene.Z_star).problem)
+    prep_ms, _ = median_ms(prep, (params, cs, obs), repeats)
+    prob = prep(params, cs, obs)
+    settings = ctl.qp_settings(cfg, dtype)
+    solve = jax.jit(lambda H, f, C, d: qp.solve(H, f, C, d, settings).x)
+    qp_ms, _ = median_ms(solve, (prob.H, prob.f, prob.C, prob.d), repeats)
+    return dict(step_ms=step_ms, step_p99_ms=step_p99, assemble_ms=prep_ms, qp_ms=qp_ms, n=int(prob.H.shape[0]), m=int(prob.C.shape[0]))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--config", default="paper_sim")
+    ap.add_argument("--repeats", type=int, default=300)
+    ap.add_argument("--backend", default=None, help="override controller.qp.backend")
+    args = ap.parse_args()
+    cfg = resolve_config(args.config)
+    if args.backend:
+        cfg = replace(cfg, **{"controller.qp.backend": args.backend})
+    out = {}
+    print(f"config {args.config}, horizon {cfg.controller.horizon}, backend {cfg.controller.qp.backend}, "
+          f"devices {jax.devices()}")
+    print(f"{'dtype':8s} {'step median':>12s} {'step p99':>10s} {'assembly':>10s} {'QP solve':>10s} {'QP share':>9s}  (n, m)")
+    for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
+        r = bench(cfg, dt, args.repeats)
+        share = r["qp_ms"] / r["step_ms"]
+        print(f"{name:8s} {r['step_ms']:10.3f}ms {r['step_p99_ms']:8.3f}ms {r['assemble_ms']:8.3f}ms {r['qp_ms']:8.3f}ms {100 * share:8.1f}%  ({r['n']}, {r['m']})")
+        out.update({
+            f"median_step_ms_{name}": round(r["step_ms"], 4),
+            f"p99_step_ms_{name}": round(r["step_p99_ms"], 4),
+            f"median_qp_ms_{name}": round(r["qp_ms"], 4),
+            f"median_assembly_ms_{name}": round(r["assemble_ms"], 4),
+            f"qp_share_{name}": round(share, 3),
+        })
+    out["ratio_step_vs_20ms_budget_float64"] = round(20.0 / out["median_step_ms_float64"], 2)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
