@@ -36,7 +36,9 @@ class Projection:
 
     A point is visible when it lies in front of the camera (Z > min_depth) and inside the image.
     For a point behind the camera the pixels are computed with the depth clamped to ``min_depth``
-    (finite, never NaN) and ``in_front`` is False: callers must use the masks.
+    (finite) and ``in_front`` is False; a point with a non-finite coordinate is projected to the
+    principal point with both masks False. The pixels are therefore always finite: callers must
+    use the masks (``visible``).
     """
 
     s: Array
@@ -51,12 +53,14 @@ class Projection:
 
 def project(K: Intrinsics, cP: Array, min_depth: float = 0.05) -> Projection:
     """Project points ``cP`` (3, N) given in the camera frame to pixels (eq. 3)."""
+    finite = jnp.all(jnp.isfinite(cP), axis=0)
+    cP = jnp.where(finite[None], cP, jnp.array([0.0, 0.0, 1.0], cP.dtype)[:, None])
     X, Y, Z = cP[0], cP[1], cP[2]
-    in_front = Z > min_depth
+    in_front = (Z > min_depth) & finite
     Zs = jnp.where(in_front, Z, min_depth)
     u = K.fx * X / Zs + K.cx
     v = K.fy * Y / Zs + K.cy
-    in_image = (u >= 0) & (u <= K.width) & (v >= 0) & (v <= K.height)
+    in_image = (u >= 0) & (u <= K.width) & (v >= 0) & (v <= K.height) & finite
     s = jnp.stack([u, v], axis=-1).reshape(-1)
     return Projection(s=s, Z=Z, in_front=in_front, in_image=in_image)
 

@@ -100,6 +100,8 @@ class QPSettings:
     warm_start: bool = struct.field(pytree_node=False, default=True)
     # fraction to the boundary in the interior point line search
     step_fraction: float = struct.field(pytree_node=False, default=0.99)
+    # ipm: finish with an active-set polish (one extra factorisation), kept only if it passes KKT
+    polish: bool = struct.field(pytree_node=False, default=True)
     # "kkt": our implicit KKT VJP for every backend; "native": the backend's own VJP
     diff: str = struct.field(pytree_node=False, default="kkt")
     qpax_target_kappa: float = struct.field(pytree_node=False, default=1e-7)
@@ -375,8 +377,57 @@ def _ipm_forward(H, f, C, d, warm_x, settings: QPSettings):
     else:
         raise ValueError(f"unknown loop {settings.loop!r}; expected 'fori' or 'while'")
     it = jnp.where(~done & converged_at(x, s, z), settings.max_iter, it)
+    if settings.polish:
+        x, s, z = _polish(H, f, Cs, ds, x, s, z, settings)
     # back to the caller's row scaling: s_raw = s * |C_i|, z_raw = z / |C_i|
     return x, s * rn, z / rn, it
+
+
+def _wcap(H):
+    """Penalty weight that stands in for an active row (rows of unit norm) in the active-set
+    solves: large enough that augmented-Lagrangian passes contract fast (~ |H| / w_cap each), small
+    enough that the round-off of K = H + w_cap C_A^T C_A (~ eps w_cap) stays below 1e-10 (f64)."""
+    hscale = 1.0 + jnp.max(jnp.abs(jnp.diag(H)))
+    return hscale / jnp.finfo(H.dtype).eps ** (1.0 / 3.0), hscale
+
+
+def _polish(H, f, Cs, ds, x, s, z, settings: QPSettings, n_al: int = 4):
+    """Active-set polish of an interior-point iterate (rows equilibrated).
+
+    Guess the active set A = {z_i > s_i}, solve the equality-constrained QP on A by a few
+    augmented-Lagrangian passes on one factorisation of H + w_cap C_A^T C_A, and keep the result
+    only if it satisfies the KKT conditions to tolerance (z_A >= 0, C x <= d); otherwise keep
+    the interior-point iterate.  Removes the O(mu / z) error of active rows' slacks, so x is
+    accurate to round-off once the active set is identified.
+    """
+    dtype = H.dtype
+    n = H.shape[0]
+    act = z > s
+    wcap, hscale = _wcap(H)
+    wa = jnp.where(act, wcap, 0.0)
+    reg = jnp.finfo(dtype).eps * hscale
+    K = H + (Cs.T * wa) @ Cs + reg * jnp.eye(n, dtype=dtype)
+    F = _factor(K, settings.linear_solver)
+    rhs0 = -f + Cs.T @ (wa * ds)
+    lam = jnp.zeros_like(z)
+    xp = x
+    for _ in range(n_al):
+        xp = _fsolve(F, rhs0 - Cs.T @ lam, settings.linear_solver)
+        lam = jnp.where(act, lam + wcap * (Cs @ xp - ds), 0.0)
+    r = ds - Cs @ xp
+    pscale = 1.0 + jnp.max(jnp.abs(ds), initial=0.0)
+    cscale = 1.0 + jnp.maximum(jnp.max(jnp.abs(f), initial=0.0), jnp.max(jnp.abs(H @ xp), initial=0.0))
+    ok = (
+        jnp.all(jnp.isfinite(xp))
+        & jnp.all(jnp.isfinite(lam))
+        & (jnp.min(r, initial=0.0) >= -settings.tol * pscale)
+        & (jnp.min(lam, initial=0.0) >= -settings.tol * cscale)
+        & (jnp.max(jnp.abs(jnp.where(act, r, 0.0)), initial=0.0) <= settings.tol * pscale)
+        & (jnp.max(jnp.abs(H @ xp + f + Cs.T @ lam)) <= settings.dual_tol * cscale)
+    )
+    sp = jnp.where(act, 0.0, jnp.maximum(r, 0.0))
+    zp = jnp.maximum(lam, 0.0)
+    return jnp.where(ok, xp, x), jnp.where(ok, sp, s), jnp.where(ok, zp, z)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -428,11 +479,10 @@ _FORWARD = {"ipm": _ipm_forward, "qpax": _qpax_forward, "jaxopt_osqp": _jaxopt_r
 # implicit-KKT reverse mode
 
 
-def _kkt_vjp(H, C, d, x, s, z, gx, gs, gz, kind, n_al: int = 3):
+def _kkt_vjp(H, C, d, x, s, z, gx, gs, gz, kind, n_al: int = 4):
     """VJP of (x, s, z) by implicit differentiation of the KKT conditions (see module docstring).
 
-    Rows are equilibrated; rows whose weight w = z/s exceeds w_cap = (1 + max diag H)/sqrt(eps)
-    are treated as active equalities C_i v = g_z,i, solved by a few augmented-Lagrangian passes
+    Rows are equilibrated; rows whose weight w = z/s exceeds w_cap (see `_wcap`) are treated as active equalities C_i v = g_z,i, solved by a few augmented-Lagrangian passes
     on the capped matrix K = H + C^T diag(min(w, w_cap)) C -- the weights of an interior point
     solution reach 1e14 and more, and K with those is too ill-conditioned for accurate gradients.
     """
@@ -442,8 +492,7 @@ def _kkt_vjp(H, C, d, x, s, z, gx, gs, gz, kind, n_al: int = 3):
     tiny = jnp.finfo(dtype).tiny ** 0.5
     rn = _row_norms(C)
     Cn = C / rn[:, None]
-    hscale = 1.0 + jnp.max(jnp.abs(jnp.diag(H)))
-    wcap = hscale / jnp.sqrt(jnp.finfo(dtype).eps)
+    wcap, hscale = _wcap(H)
     w = jnp.maximum(z, 0.0) / jnp.maximum(s, tiny)
     wn = w * rn * rn  # weight of the equilibrated row
     act = wn >= wcap
