@@ -134,5 +134,11 @@ sim:
   pixel_noise_std: 0.5      # ours: 0.5 px feature noise
   seed: 0
   success_px: 10.0
+  success_hold: 1.0
   stall_time: 5.0
   stall_speed: 0.02
+  lost_time: 1.0
+  end_on_success: false          # the marker keeps moving: track to the end
+  chunk_size: 256
+  batching: vmap
+  map_batch: 8

@@ -141,5 +141,11 @@ sim:
   pixel_noise_std: 0.0
   seed: 0
   success_px: 10.0
+  success_hold: 1.0
   stall_time: 5.0
   stall_speed: 0.02
+  lost_time: 1.0
+  end_on_success: true
+  chunk_size: 256
+  batching: vmap
+  map_batch: 8

@@ -3,6 +3,11 @@
     covg check-config FILE            validate a config and print it resolved (YAML)
     covg show-scene CONFIG [--seed S] [--out FILE.png]
                                       draw a scene: the configured one, or a random draw with --seed
+    covg sweep CONFIG [--scenes N] [--seed S] [--controller NAME] [--out DIR] [--fixed-scene]
+                                      closed-loop episodes over many scenes: per_scene.csv,
+                                      summary.json and figures in DIR
+    covg run CONFIG [--out DIR] [--controller NAME] [--seed S]
+                                      one episode of the configured scene and the paper's figure kinds
 
 CONFIG is a path to a YAML file or the name of a built-in config (``paper_sim``, ``hardware``).
 Exit status: 0 on success, 2 on a config error (the message names the dotted path and the value).
@@ -11,6 +16,7 @@ Exit status: 0 on success, 2 on a config error (the message names the dotted pat
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 import yaml
@@ -45,6 +51,53 @@ def _cmd_show_scene(args) -> int:
     return 0
 
 
+def _dtype(args):
+    import jax
+    import jax.numpy as jnp
+
+    if args.float64:
+        jax.config.update("jax_enable_x64", True)
+        return jnp.float64
+    return jnp.float32
+
+
+def _cmd_sweep(args) -> int:
+    from . import sweep
+
+    cfg = resolve_config(args.config)
+    dtype = _dtype(args)
+    summary = sweep.run_sweep(
+        cfg, scenes=args.scenes, seed=args.seed, out_dir=args.out, controller=args.controller, fixed=args.fixed_scene, dtype=dtype,
+        progress=not args.no_progress, plot_episodes=args.plot_episodes,
+    )
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {args.out}/per_scene.csv, summary.json and figures")
+    return 0
+
+
+def _cmd_run(args) -> int:
+    import jax
+
+    from . import controller as ctl, controllers, plots, sim
+    from .scene import scene_from_config
+
+    cfg = controllers.configure(resolve_config(args.config), args.controller)
+    dtype = _dtype(args)
+    scene = scene_from_config(cfg, dtype)
+    params = ctl.init_params(cfg, dtype)
+    traj, m = sim.rollout(cfg, params, scene, jax.random.PRNGKey(args.seed))
+    paths = plots.run_figures(cfg, scene, traj, args.out)
+    outcome = next((o for o in ("collision", "lost", "stall", "success") if bool(getattr(m, o))), "time-out")
+    print(json.dumps({
+        "controller": cfg.controller.name, "outcome": outcome, "steps": int(m.steps),
+        "final_error_px": float(m.final_error_px), "rmse_px": float(m.rmse_px),
+        "min_clearance_m": float(m.min_clearance_m), "path_length_m": float(m.path_length_m),
+        "qp_failures": int(m.qp_failures), "fov_violation_steps": int(m.fov_violation_steps),
+    }, indent=2))
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="covg", description="CoVG-MPC visual servoing in JAX")
     sub = p.add_subparsers(dest="command", required=True)
@@ -58,6 +111,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=None, help="draw a random scene from the config's generator")
     s.add_argument("--out", default="scene.png")
     s.set_defaults(func=_cmd_show_scene)
+
+    from .controllers import NAMES
+
+    w = sub.add_parser("sweep", help="closed-loop episodes over many scenes")
+    w.add_argument("config", nargs="?", default="paper_sim")
+    w.add_argument("--scenes", type=int, default=64)
+    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--controller", choices=NAMES, default=None, help="default: controller.name of the config")
+    w.add_argument("--out", default="out/sweep")
+    w.add_argument("--fixed-scene", action="store_true", help="the configured scene with jittered start poses, not random scenes")
+    w.add_argument("--float64", action="store_true", help="run in float64 (default float32)")
+    w.add_argument("--plot-episodes", type=int, default=8, help="episodes re-run with trajectories for the figures")
+    w.add_argument("--no-progress", action="store_true")
+    w.set_defaults(func=_cmd_sweep)
+
+    r = sub.add_parser("run", help="one episode of the configured scene, with figures")
+    r.add_argument("config", nargs="?", default="paper_sim")
+    r.add_argument("--controller", choices=NAMES, default=None)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--out", default="out/run")
+    r.add_argument("--float64", action="store_true")
+    r.set_defaults(func=_cmd_run)
     return p
 
 

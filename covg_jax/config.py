@@ -341,8 +341,14 @@ class SimConfig:
     pixel_noise_std: float = _f(0.0, ge=0.0)
     seed: int = _f(0, ge=0)
     success_px: float = _f(10.0, gt=0.0)  # RMS pixel error counting as success
-    stall_time: float = _f(5.0, gt=0.0)
-    stall_speed: float = _f(0.02, ge=0.0)
+    success_hold: float = _f(1.0, ge=0.0)  # ... held this long (s) ends the episode as a success
+    stall_time: float = _f(5.0, gt=0.0)  # base slower than stall_speed this long (s), error above success_px
+    stall_speed: float = _f(0.02, ge=0.0)  # m/s
+    lost_time: float = _f(1.0, gt=0.0)  # a feature outside the image this long (s): target lost
+    end_on_success: bool = True  # False: keep tracking after success (moving targets)
+    chunk_size: int = _f(256, ge=1)  # scenes per jitted batch in sweeps (bounds memory)
+    batching: str = _f("vmap", choices=("vmap", "map"))  # vmap, or lax.map(batch_size=map_batch) inside a chunk
+    map_batch: int = _f(8, ge=1)
 
 
 @dataclass(frozen=True)

@@ -134,10 +134,13 @@ def init_state(cfg: Config, params: ControllerParams, obs: Observation | None = 
 
 
 def qp_settings(cfg: Config, dtype=jnp.float64) -> qp.QPSettings:
-    """QP settings from the config; the tolerance is floored at 1e3 eps of ``dtype``."""
+    """QP settings from the config; the tolerance is floored at 1e3 eps of ``dtype`` and the
+    violation tolerance (rows are in scaled units: pixels / pixel_scale, m, m/s, rad) at 1e-6 in
+    float64 and 1e-3 in float32."""
     q = cfg.controller.qp
-    tol = max(q.tol, 1e3 * float(jnp.finfo(dtype).eps))
-    return qp.QPSettings(backend=q.backend, max_iter=q.max_iter, tol=tol)
+    eps = float(jnp.finfo(dtype).eps)
+    tol = max(q.tol, 1e3 * eps)
+    return qp.QPSettings(backend=q.backend, max_iter=q.max_iter, tol=tol, violation_tol=1e-6 if eps < 1e-10 else 1e-3)
 
 
 def td_settings(cfg: Config) -> adp.TDSettings:

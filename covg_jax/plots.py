@@ -100,3 +100,189 @@ def show_scene(cfg: Config, scene: Scene, out: str | Path, title: str = "") -> P
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Sweeps and single runs
+# --------------------------------------------------------------------------------------------
+
+
+def _tree_index(tree, i):
+    import jax
+
+    return jax.tree_util.tree_map(lambda a: a[i], tree)
+
+
+def _active_len(traj) -> int:
+    return int(np.sum(np.asarray(traj.active))) + 1
+
+
+def sweep_figures(cfg: Config, scenes: Scene, trajs, metrics, out_dir: str | Path, shared_obstacles: bool = False) -> list[Path]:
+    """trajectories.png (top-down), error_bands.png (RMS error vs time), histograms.png."""
+    out_dir = Path(out_dir)
+    paths = []
+    k = int(np.asarray(scenes.start_state).shape[0])
+    if shared_obstacles:
+        fig, ax = plt.subplots(figsize=(7, 6))
+        axes = [ax] * k
+        draw_obstacles(ax, _tree_index(scenes, 0))
+    else:
+        cols = min(4, k)
+        rows = int(np.ceil(k / cols))
+        fig, grid = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.4 * rows), squeeze=False)
+        axes = list(grid.ravel())
+        for j in range(k, len(axes)):
+            axes[j].axis("off")
+    for i in range(k):
+        sc, tr = _tree_index(scenes, i), _tree_index(trajs, i)
+        ax = axes[i]
+        if not shared_obstacles:
+            draw_obstacles(ax, sc)
+        n = _active_len(tr)
+        X = np.asarray(tr.states)[:n]
+        ax.plot(X[:, 0], X[:, 1], lw=1.2)
+        ax.plot(X[0, 0], X[0, 1], "o", color="k", ms=3)
+        P = np.asarray(sc.target_points)
+        ax.plot(P[0], P[1], "s", color="tab:red", ms=3)
+        g = np.asarray(sc.desired_state)
+        ax.plot(g[0], g[1], "*", color="tab:purple", ms=8)
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+        if not shared_obstacles:
+            ax.set_title(f"scene {i}", fontsize=8)
+    fig.suptitle(f"{cfg.controller.name}: trajectories (o start, * goal, red target)", fontsize=10)
+    fig.tight_layout()
+    paths.append(out_dir / "trajectories.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    err = np.asarray(metrics.rms_px_t)
+    valid = np.asarray(metrics.valid, bool)
+    t = cfg.sim.dt * np.arange(1, err.shape[1] + 1)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    if valid.any():
+        e = err[valid]
+        q = np.percentile(e, [10, 25, 50, 75, 90], axis=0)
+        ax.fill_between(t, q[0], q[4], alpha=0.2, label="10-90%")
+        ax.fill_between(t, q[1], q[3], alpha=0.35, label="25-75%")
+        ax.plot(t, q[2], lw=1.5, label="median")
+    ax.axhline(cfg.sim.success_px, color="tab:green", ls="--", lw=1, label="success threshold")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("RMS feature error (px)")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_title(f"{cfg.controller.name}: visual error over {int(valid.sum())} scenes")
+    fig.tight_layout()
+    paths.append(out_dir / "error_bands.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    clr = np.asarray(metrics.min_clearance_m)[valid]
+    a1.hist(clr[np.isfinite(clr)], bins=30, color="tab:blue", alpha=0.8)
+    a1.axvline(0.0, color="tab:red", lw=1)
+    a1.axvline(cfg.robot.safety_buffer, color="tab:orange", ls="--", lw=1, label="safety buffer")
+    a1.set_xlabel("minimum clearance (m)")
+    a1.set_ylabel("scenes")
+    a1.legend(fontsize=8)
+    r = np.asarray(metrics.rmse_px)[valid]
+    a2.hist(r[np.isfinite(r)], bins=30, color="tab:purple", alpha=0.8)
+    a2.set_xlabel("visual RMSE (px)")
+    fig.tight_layout()
+    paths.append(out_dir / "histograms.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    return paths
+
+
+def run_figures(cfg: Config, scene: Scene, traj, out_dir: str | Path) -> list[Path]:
+    """Paper A figure kinds for one episode (Figs. 3, 5, 6): trajectory, error, feature tracks,
+    position and heading with theta_ref, gimbal angles."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    n = _active_len(traj)
+    X = np.asarray(traj.states)[:n]
+    S = np.asarray(traj.s)[:n]
+    t = cfg.sim.dt * np.arange(n)
+    info = traj.info
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(7, 6))
+    draw_obstacles(ax, scene)
+    ax.plot(X[:, 0], X[:, 1], lw=1.5, label="robot")
+    for i in range(0, n, max(n // 12, 1)):
+        draw_robot(ax, cfg, X[i], color="tab:blue")
+    Pt = np.asarray(traj.target)[:n].mean(axis=2)
+    ax.plot(Pt[:, 0], Pt[:, 1], color="tab:red", lw=1, label="target centroid")
+    g = np.asarray(scene.desired_state)
+    ax.plot(g[0], g[1], "*", color="tab:purple", ms=10, label="goal (sees s*)")
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("top-down trajectory")
+    fig.tight_layout()
+    paths.append(out_dir / "trajectory.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    err = np.sqrt(np.mean((S - np.asarray(scene.s_star)) ** 2, axis=1))
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(t, err)
+    ax.axhline(cfg.sim.success_px, color="tab:green", ls="--", lw=1)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("RMS feature error (px)")
+    ax.grid(alpha=0.3)
+    ax.set_title("visual servoing error")
+    fig.tight_layout()
+    paths.append(out_dir / "error.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 5.5))
+    draw_image(ax, cfg, S[-1], np.asarray(scene.s_star))
+    uv = S.reshape(n, 4, 2)
+    for k in range(4):
+        ax.plot(uv[:, k, 0], uv[:, k, 1], lw=1)
+    ax.set_title("feature tracks in the image")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    paths.append(out_dir / "features.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    th_ref = np.asarray(info.theta_ref)[: n - 1]
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    a1.plot(t, X[:, 0], label="x")
+    a1.plot(t, X[:, 1], label="y")
+    a1.set_ylabel("position (m)")
+    a1.legend(fontsize=8)
+    a1.grid(alpha=0.3)
+    wrap = lambda a: np.arctan2(np.sin(a), np.cos(a))  # noqa: E731
+    a2.plot(t, wrap(X[:, 2]), label="heading theta")
+    a2.plot(t[:-1], wrap(th_ref), "--", label="theta_ref (VICG)")
+    a2.plot(t, wrap(X[:, 2] + X[:, 3]), ":", label="camera azimuth")
+    a2.set_ylabel("angle (rad)")
+    a2.set_xlabel("time (s)")
+    a2.legend(fontsize=8)
+    a2.grid(alpha=0.3)
+    fig.tight_layout()
+    paths.append(out_dir / "pose_heading.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(t, X[:, 3], label="pan psi")
+    ax.plot(t, X[:, 4], label="tilt phi (> 0 down)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("rad")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_title("gimbal angles")
+    fig.tight_layout()
+    paths.append(out_dir / "gimbal.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    return paths

@@ -396,8 +396,9 @@ def _polish(H, f, Cs, ds, x, s, z, settings: QPSettings, n_al: int = 4):
 
     Guess the active set A = {z_i > s_i}, solve the equality-constrained QP on A by a few
     augmented-Lagrangian passes on one factorisation of H + w_cap C_A^T C_A, and keep the result
-    only if it satisfies the KKT conditions to tolerance (z_A >= 0, C x <= d); otherwise keep
-    the interior-point iterate.  Removes the O(mu / z) error of active rows' slacks, so x is
+    only if its KKT residual (violation of C x <= d, |C_A x - d_A|, stationarity, negative z_A) is
+    no larger than the interior-point iterate's (primal, dual, max s*z), or than max(tol,
+    10 eps^(2/3)); otherwise keep the iterate.  Removes the O(mu / z) error of active rows' slacks, so x is
     accurate to round-off once the active set is identified.
     """
     dtype = H.dtype
@@ -417,13 +418,21 @@ def _polish(H, f, Cs, ds, x, s, z, settings: QPSettings, n_al: int = 4):
     r = ds - Cs @ xp
     pscale = 1.0 + jnp.max(jnp.abs(ds), initial=0.0)
     cscale = 1.0 + jnp.maximum(jnp.max(jnp.abs(f), initial=0.0), jnp.max(jnp.abs(H @ xp), initial=0.0))
+    merit_pol = jnp.maximum(
+        jnp.maximum(
+            jnp.max(jnp.where(act, jnp.abs(r), jnp.maximum(-r, 0.0)), initial=0.0) / pscale,
+            jnp.max(jnp.abs(H @ xp + f + Cs.T @ lam)) / cscale,
+        ),
+        jnp.max(jnp.maximum(-lam, 0.0), initial=0.0) / cscale,
+    )
+    rp_i, rd_i, cp_i, _ = _measures(H, f, Cs, ds, x, s, z, jnp.ones_like(ds))
+    merit_ipm = jnp.maximum(jnp.maximum(rp_i, rd_i), cp_i)
+    # the polish's own round-off level is ~ eps * w_cap / hscale = eps^(2/3)
+    polish_floor = 10.0 * float(jnp.finfo(dtype).eps) ** (2.0 / 3.0)
     ok = (
         jnp.all(jnp.isfinite(xp))
         & jnp.all(jnp.isfinite(lam))
-        & (jnp.min(r, initial=0.0) >= -settings.tol * pscale)
-        & (jnp.min(lam, initial=0.0) >= -settings.tol * cscale)
-        & (jnp.max(jnp.abs(jnp.where(act, r, 0.0)), initial=0.0) <= settings.tol * pscale)
-        & (jnp.max(jnp.abs(H @ xp + f + Cs.T @ lam)) <= settings.dual_tol * cscale)
+        & (merit_pol <= jnp.maximum(merit_ipm, jnp.maximum(settings.tol, polish_floor)))
     )
     sp = jnp.where(act, 0.0, jnp.maximum(r, 0.0))
     zp = jnp.maximum(lam, 0.0)

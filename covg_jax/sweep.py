@@ -1,0 +1,146 @@
+"""The main job: closed-loop episodes over many scenes from a config, with a summary and figures.
+
+    summary = run_sweep(cfg, scenes=N, seed=S, out_dir=DIR)
+
+Scenes are drawn by ``scene_sampler.sample_scenes`` (random mode) or are the configured scene with
+a jittered start pose (``fixed=True``, docs/simulation.md). Everything random comes from ``seed``:
+the same seed gives the same sweep, chunked or sharded.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import controller as ctl, controllers, sim
+from .config import Config
+from .scene import Scene, point_gimbal, scene_from_config
+from .scene_sampler import sample_scenes
+
+CSV_FIELDS = (
+    "scene", "valid", "success", "collision", "stall", "lost", "steps", "fov_violation_steps", "qp_failures",
+    "min_clearance_m", "rmse_px", "final_error_px", "time_to_success_s", "path_length_m", "control_effort",
+)
+
+
+def fixed_scenes(cfg: Config, n: int, key, dtype=jnp.float32, xy_jitter: float = 0.2, heading_jitter: float = 0.1) -> Scene:
+    """``n`` copies of the configured scene, each with its start pose jittered (uniform, +-)."""
+    base = scene_from_config(cfg, dtype)
+    u = jax.random.uniform(key, (n, 3), dtype, -1.0, 1.0) * jnp.asarray([xy_jitter, xy_jitter, heading_jitter], dtype)
+
+    def one(d):
+        st = base.start_state.at[:3].add(d)
+        if cfg.scene.point_gimbal_at_target:
+            st = point_gimbal(cfg, st, base.target_points)
+        return base.replace(start_state=st)
+
+    return jax.jit(jax.vmap(one))(u)
+
+
+def make_scenes(cfg: Config, n: int, seed: int, fixed: bool, dtype=jnp.float32) -> Scene:
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+    return fixed_scenes(cfg, n, key, dtype) if fixed else sample_scenes(key, cfg, n, dtype)
+
+
+def summarize(cfg: Config, metrics: sim.EpisodeMetrics, seed: int, timings: dict, devices: int) -> dict:
+    m = metrics
+    valid = np.asarray(m.valid, bool)
+    steps = np.asarray(m.steps, float)
+    n = int(valid.sum())
+    tot_steps = max(float(steps[valid].sum()), 1.0)
+    rate = lambda a: float(np.asarray(a, float)[valid].mean()) if n else float("nan")  # noqa: E731
+    run_s = timings.get("run_s", float("nan"))
+    return {
+        "controller": cfg.controller.name,
+        "scenes": int(len(valid)),
+        "valid_scenes": n,
+        "steps": int(cfg.sim.steps),
+        "dt_s": cfg.sim.dt,
+        "seed": int(seed),
+        "success_rate": rate(m.success),
+        "collision_rate": rate(m.collision),
+        "stall_rate": rate(m.stall),
+        "lost_rate": rate(m.lost),
+        "fov_violation_rate": float(np.asarray(m.fov_violation_steps, float)[valid].sum() / tot_steps),
+        "qp_failure_rate": float(np.asarray(m.qp_failures, float)[valid].sum() / max(float(np.asarray(m.qp_solves, float)[valid].sum()), 1.0)),
+        "min_clearance_m": float(np.min(np.asarray(m.min_clearance_m)[valid])) if n else float("nan"),
+        "mean_min_clearance_m": rate(m.min_clearance_m),
+        "median_rmse_px": float(np.median(np.asarray(m.rmse_px)[valid])) if n else float("nan"),
+        "median_final_error_px": float(np.median(np.asarray(m.final_error_px)[valid])) if n else float("nan"),
+        "scene_steps_per_s": float(len(valid) * cfg.sim.steps / run_s) if run_s > 0 else float("nan"),
+        "compile_s": timings.get("compile_s", float("nan")),
+        "wall_s": timings.get("wall_s", float("nan")),
+        "devices": int(devices),
+    }
+
+
+def write_csv(path: Path, metrics: sim.EpisodeMetrics) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(CSV_FIELDS)
+        cols = {f: np.asarray(getattr(metrics, f)) for f in CSV_FIELDS[1:]}
+        for i in range(len(cols["valid"])):
+            row = [i]
+            for f in CSV_FIELDS[1:]:
+                v = cols[f][i]
+                row.append(int(v) if v.dtype == bool or np.issubdtype(v.dtype, np.integer) else f"{float(v):.6g}")
+            w.writerow(row)
+
+
+def run_sweep(
+    cfg: Config,
+    scenes: int,
+    seed: int = 0,
+    out_dir: str | Path | None = None,
+    controller: str | None = None,
+    fixed: bool = False,
+    dtype=jnp.float32,
+    mesh=None,
+    progress: bool = True,
+    plot_episodes: int = 8,
+    params: ctl.ControllerParams | None = None,
+) -> dict:
+    """Run the sweep; write ``per_scene.csv``, ``summary.json`` and figures to ``out_dir``."""
+    t_start = time.perf_counter()
+    cfg = controllers.configure(cfg, controller)
+    params = ctl.init_params(cfg, dtype) if params is None else params
+    sc = make_scenes(cfg, scenes, seed, fixed, dtype)
+    keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 2), scenes)
+    mesh = sim.scene_mesh() if mesh is None else mesh
+    timings: dict = {}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=scenes, unit="scene", desc=f"{cfg.controller.name} sweep")
+
+    def tick(done, total):
+        if bar is not None:
+            bar.update(done - bar.n)
+
+    metrics = sim.run_batch(cfg, params, sc, keys, mesh=mesh, progress=tick, timings=timings)
+    if bar is not None:
+        bar.close()
+    timings["wall_s"] = time.perf_counter() - t_start
+    summary = summarize(cfg, metrics, seed, timings, mesh.size)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        write_csv(out / "per_scene.csv", metrics)
+        k = min(plot_episodes, scenes)
+        if k > 0:
+            from . import plots
+
+            sub = jax.tree_util.tree_map(lambda a: a[:k], sc)
+            trajs, _ = jax.vmap(lambda s, kk: sim.rollout(cfg, params, s, kk))(sub, keys[:k])
+            plots.sweep_figures(cfg, sub, trajs, metrics, out, shared_obstacles=fixed)
+        timings["wall_s"] = time.perf_counter() - t_start
+        summary["wall_s"] = timings["wall_s"]
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
