@@ -47,13 +47,13 @@ scene:
   point_gimbal_at_target: true
   max_obstacles: 8
   max_vertices: 8
-  # ours: a cluttered passage between two walls
+  # ours: a cluttered passage between two walls, 4 m apart
   obstacles:
-    - {kind: box, center: [3.0, 1.6], size: [6.0, 0.2], yaw: 0.0}
-    - {kind: box, center: [3.0, -1.6], size: [6.0, 0.2], yaw: 0.0}
-    - {kind: circle, center: [2.0, 0.2], radius: 0.25}
-    - {kind: box, center: [3.5, -0.9], size: [0.5, 0.5], yaw: 0.4}
-    - {kind: circle, center: [4.8, 0.9], radius: 0.2}
+    - {kind: box, center: [3.5, 2.0], size: [8.0, 0.2], yaw: 0.0}
+    - {kind: box, center: [3.5, -2.0], size: [8.0, 0.2], yaw: 0.0}
+    - {kind: circle, center: [2.0, 0.5], radius: 0.2}
+    - {kind: box, center: [3.3, -0.9], size: [0.4, 0.4], yaw: 0.4}
+    - {kind: circle, center: [4.6, 1.1], radius: 0.2}
   motion:                   # ours: the marker is carried along the passage and back
     velocity: [0.0, 0.0, 0.0]
     waypoint_times: [0.0, 6.0, 12.0, 18.0]

@@ -104,7 +104,7 @@ controller:
   vicg:
     s_v: 1.5
     k_a: 0.5
-    k_vicg: 1.2
+    k_vicg: 5.0               # ours (the paper prints 1.2 for its hardware run only): 1.2 and 3.0 stall at the L-wall here
     k_p: 1.0
     eps: 0.05
     sector_deg: 70.0

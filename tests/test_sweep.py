@@ -1,0 +1,95 @@
+"""Sweeps: events, metrics, determinism, chunking, sharding, and the files a sweep writes."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from covg_jax import controller as ctl, sim, sweep
+from covg_jax.config import replace, resolve_config
+
+CFG = replace(resolve_config("paper_sim"), **{"sim.steps": 30, "sim.chunk_size": 3, "lidar.num_beams": 61})
+
+
+def test_chunking_and_seed_determinism():
+    params = ctl.init_params(CFG)
+    scenes = sweep.make_scenes(CFG, 7, 3, fixed=False)
+    keys = jax.random.split(jax.random.PRNGKey(1), 7)
+    a = sim.run_batch(CFG, params, scenes, keys)
+    b = sim.run_batch(replace(CFG, **{"sim.chunk_size": 7}), params, scenes, keys)
+    for f in ("rmse_px", "min_clearance_m", "path_length_m", "steps"):
+        np.testing.assert_allclose(np.asarray(getattr(a, f), float), np.asarray(getattr(b, f), float), rtol=1e-5, atol=1e-6)
+    again = sim.run_batch(CFG, params, sweep.make_scenes(CFG, 7, 3, fixed=False), keys)
+    np.testing.assert_array_equal(np.asarray(a.rmse_px), np.asarray(again.rmse_px))
+
+
+def test_events_freeze_a_finished_episode():
+    # a scene whose start is in collision: the episode ends at the first step and stays frozen
+    base = sweep.make_scenes(CFG, 1, 0, fixed=True)
+    sc = jax.tree_util.tree_map(lambda a: a[0], base)
+    wall = sc.polygons[0]
+    inside = jnp.mean(wall, axis=0)
+    sc = sc.replace(start_state=sc.start_state.at[:2].set(inside))
+    traj, m = sim.rollout(CFG, ctl.init_params(CFG), sc, jax.random.PRNGKey(0))
+    assert bool(m.collision) and int(m.steps) == 1
+    X = np.asarray(traj.states)
+    np.testing.assert_array_equal(X[2:], np.repeat(X[1:2], len(X) - 2, axis=0))
+    assert np.all(np.asarray(traj.u)[1:] == 0)
+
+
+def test_success_event_and_time_to_success():
+    # start at the desired state: success after success_hold, episode ends there
+    sc = jax.tree_util.tree_map(lambda a: a[0], sweep.make_scenes(CFG, 1, 0, fixed=True))
+    sc = sc.replace(start_state=sc.desired_state)
+    _, m = sim.rollout(CFG, ctl.init_params(CFG), sc, jax.random.PRNGKey(0))
+    hold = int(np.ceil(CFG.sim.success_hold / CFG.sim.dt))
+    assert bool(m.success) and not bool(m.collision)
+    np.testing.assert_allclose(float(m.time_to_success_s), hold * CFG.sim.dt, rtol=1e-5)
+    assert int(m.steps) == hold
+
+
+def test_update_events_stall_and_lost():
+    ev = sim.Events(done=jnp.asarray(False), success=jnp.asarray(False), collision=jnp.asarray(False),
+                    stall=jnp.asarray(False), lost=jnp.asarray(False), success_run=jnp.asarray(0),
+                    stall_run=jnp.asarray(0), lost_run=jnp.asarray(0), t_success=jnp.asarray(jnp.inf))
+    for k in range(int(np.ceil(CFG.sim.stall_time / CFG.sim.dt))):
+        ev = sim.update_events(CFG, ev, k * CFG.sim.dt, jnp.asarray(50.0), jnp.asarray(0.0), jnp.asarray(True), jnp.asarray(1.0))
+    assert bool(ev.stall) and bool(ev.done) and not bool(ev.lost)
+    ev2 = ev.replace(done=jnp.asarray(False), stall=jnp.asarray(False), stall_run=jnp.asarray(0))
+    for k in range(int(np.ceil(CFG.sim.lost_time / CFG.sim.dt))):
+        ev2 = sim.update_events(CFG, ev2, k * CFG.sim.dt, jnp.asarray(50.0), jnp.asarray(0.5), jnp.asarray(False), jnp.asarray(1.0))
+    assert bool(ev2.lost) and bool(ev2.done)
+
+
+def test_sweep_writes_csv_summary_and_figures(tmp_path):
+    summary = sweep.run_sweep(CFG, scenes=3, seed=0, out_dir=tmp_path, fixed=True, progress=False, plot_episodes=2)
+    for key in ("controller", "scenes", "steps", "seed", "success_rate", "collision_rate", "stall_rate", "fov_violation_rate",
+                "qp_failure_rate", "min_clearance_m", "median_rmse_px", "scene_steps_per_s", "compile_s", "wall_s", "devices"):
+        assert key in summary, key
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk["scenes"] == 3 and on_disk["controller"] == "covg_mpc"
+    rows = (tmp_path / "per_scene.csv").read_text().strip().splitlines()
+    assert len(rows) == 4 and rows[0].startswith("scene,valid,success")
+    for name in ("trajectories.png", "error_bands.png", "histograms.png"):
+        assert (tmp_path / name).stat().st_size > 5000
+
+
+@pytest.mark.timeout(600)
+def test_sharded_equals_unsharded():
+    script = Path(__file__).with_name("sharded_check.py")
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    out = subprocess.run([sys.executable, str(script), "12", "4"], capture_output=True, text=True, timeout=540, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["devices"] == 2
+    # event outcomes and step counts identical; continuous figures equal to float32 round-off
+    # (the sharded program is compiled differently, so XLA does not promise bitwise equality)
+    for field, diff in res["max_abs_diff"].items():
+        tol = 0.0 if field in ("steps", "success", "collision") else 1e-4
+        assert diff <= tol, (field, diff)
