@@ -216,6 +216,20 @@ def _measures(H, f, C, d, x, s, z, rn):
     return res_p, res_d, comp, viol
 
 
+def _is_f32(dtype) -> bool:
+    return jnp.finfo(dtype).bits <= 32
+
+
+def _tolerances(dtype, settings: QPSettings):
+    """(tol, dual_tol, violation_tol) used for the status.  In float32 slacks and duals are floored
+    at sqrt(eps), so max(s*z) cannot go below ~sqrt(eps) |z|: the tolerances are floored at
+    10 sqrt(eps) ~ 3.5e-3 (violation: sqrt(eps) ~ 3.5e-4)."""
+    if _is_f32(dtype):
+        r = float(jnp.finfo(dtype).eps) ** 0.5
+        return max(settings.tol, 10 * r), max(settings.dual_tol, 10 * r), max(settings.violation_tol, r)
+    return settings.tol, settings.dual_tol, settings.violation_tol
+
+
 def _assess(H, f, C, d, x, s, z, iterations, settings: QPSettings) -> QPSolution:
     rn = _row_norms(C)
     res_p, res_d, comp, viol = _measures(H, f, C, d, x, s, z, rn)
@@ -228,11 +242,12 @@ def _assess(H, f, C, d, x, s, z, iterations, settings: QPSettings) -> QPSolution
         & jnp.all(jnp.isfinite(C))
         & jnp.all(jnp.isfinite(d))
     )
-    converged = (jnp.maximum(res_p, comp) <= settings.tol) & (res_d <= settings.dual_tol)
+    tol, dual_tol, violation_tol = _tolerances(H.dtype, settings)
+    converged = (jnp.maximum(res_p, comp) <= tol) & (res_d <= dual_tol)
     status = jnp.where(
         ~finite,
         NONFINITE,
-        jnp.where(viol > settings.violation_tol, INFEASIBLE, jnp.where(converged, SOLVED, MAX_ITER)),
+        jnp.where(viol > violation_tol, INFEASIBLE, jnp.where(converged, SOLVED, MAX_ITER)),
     ).astype(jnp.int32)
     return QPSolution(
         x=x,
@@ -310,9 +325,15 @@ def _ipm_forward(H, f, C, d, warm_x, settings: QPSettings):
     ones = jnp.ones((m,), dtype)
     reg = jnp.asarray(jnp.finfo(dtype).eps, dtype) * (1.0 + jnp.max(jnp.abs(jnp.diag(H))))
 
+    tol_r, dual_tol_r, _ = _tolerances(dtype, settings)
+
     def converged_at(x, s, z):
+        """(reached the status tolerances, reached the freezing tolerances).  They differ only in
+        float32, where the iterate keeps improving below the (floored) status tolerance."""
         rp, rd, cp, _ = _measures(H, f, Cs, ds, x, s, z, ones)
-        return (jnp.maximum(rp, cp) <= settings.tol) & (rd <= settings.dual_tol)
+        report = (jnp.maximum(rp, cp) <= tol_r) & (rd <= dual_tol_r)
+        freeze = (jnp.maximum(rp, cp) <= settings.tol) & (rd <= settings.dual_tol)
+        return report, freeze
 
     def step(x, s, z):
         rd = H @ x + f + Cs.T @ z
@@ -344,9 +365,9 @@ def _ipm_forward(H, f, C, d, warm_x, settings: QPSettings):
 
     def body(i, carry):
         x, s, z, it, done = carry
-        conv = converged_at(x, s, z)
-        it = jnp.where(conv & ~done, i, it)
-        done = done | conv
+        report, freeze = converged_at(x, s, z)
+        it = jnp.where(report & (it == settings.max_iter), i, it)
+        done = done | freeze
         xn, sn, zn, ok = step(x, s, z)
         take = ~done & ok
         # a non-finite step (e.g. an infeasible QP whose duals blow up) keeps the last finite
@@ -376,8 +397,7 @@ def _ipm_forward(H, f, C, d, warm_x, settings: QPSettings):
         _, (x, s, z, it, done) = jax.lax.while_loop(wcond, wbody, (jnp.int32(0), init))
     else:
         raise ValueError(f"unknown loop {settings.loop!r}; expected 'fori' or 'while'")
-    it = jnp.where(~done & converged_at(x, s, z), settings.max_iter, it)
-    if settings.polish:
+    if settings.polish and not _is_f32(dtype):  # the polish needs float64 round-off
         x, s, z = _polish(H, f, Cs, ds, x, s, z, settings)
     # back to the caller's row scaling: s_raw = s * |C_i|, z_raw = z / |C_i|
     return x, s * rn, z / rn, it
@@ -385,20 +405,24 @@ def _ipm_forward(H, f, C, d, warm_x, settings: QPSettings):
 
 def _wcap(H):
     """Penalty weight that stands in for an active row (rows of unit norm) in the active-set
-    solves: large enough that augmented-Lagrangian passes contract fast (~ |H| / w_cap each), small
-    enough that the round-off of K = H + w_cap C_A^T C_A (~ eps w_cap) stays below 1e-10 (f64)."""
+    solves: large enough that augmented-Lagrangian passes contract fast (~ |H| / (w_cap sigma^2)
+    each, sigma the smallest singular value of the active rows), small enough that the round-off of
+    K = H + w_cap C_A^T C_A (~ eps w_cap) stays near 1e-12 (f64).  w_cap = |H| min(1e4, eps^-1/3)."""
     hscale = 1.0 + jnp.max(jnp.abs(jnp.diag(H)))
-    return hscale / jnp.finfo(H.dtype).eps ** (1.0 / 3.0), hscale
+    return hscale * min(1e4, float(jnp.finfo(H.dtype).eps) ** (-1.0 / 3.0)), hscale
 
 
-def _polish(H, f, Cs, ds, x, s, z, settings: QPSettings, n_al: int = 4):
+_N_AL = 6  # augmented-Lagrangian passes in the polish and in the backward pass
+
+
+def _polish(H, f, Cs, ds, x, s, z, settings: QPSettings, n_al: int = _N_AL):
     """Active-set polish of an interior-point iterate (rows equilibrated).
 
     Guess the active set A = {z_i > s_i}, solve the equality-constrained QP on A by a few
     augmented-Lagrangian passes on one factorisation of H + w_cap C_A^T C_A, and keep the result
     only if its KKT residual (violation of C x <= d, |C_A x - d_A|, stationarity, negative z_A) is
     no larger than the interior-point iterate's (primal, dual, max s*z), or than max(tol,
-    10 eps^(2/3)); otherwise keep the iterate.  Removes the O(mu / z) error of active rows' slacks, so x is
+    10 eps w_cap/|H|); otherwise keep the iterate.  Removes the O(mu / z) error of active rows' slacks, so x is
     accurate to round-off once the active set is identified.
     """
     dtype = H.dtype
@@ -427,8 +451,8 @@ def _polish(H, f, Cs, ds, x, s, z, settings: QPSettings, n_al: int = 4):
     )
     rp_i, rd_i, cp_i, _ = _measures(H, f, Cs, ds, x, s, z, jnp.ones_like(ds))
     merit_ipm = jnp.maximum(jnp.maximum(rp_i, rd_i), cp_i)
-    # the polish's own round-off level is ~ eps * w_cap / hscale = eps^(2/3)
-    polish_floor = 10.0 * float(jnp.finfo(dtype).eps) ** (2.0 / 3.0)
+    # the polish's own round-off level is ~ eps * w_cap / hscale
+    polish_floor = 10.0 * float(jnp.finfo(dtype).eps) * min(1e4, float(jnp.finfo(dtype).eps) ** (-1.0 / 3.0))
     ok = (
         jnp.all(jnp.isfinite(xp))
         & jnp.all(jnp.isfinite(lam))
@@ -488,7 +512,7 @@ _FORWARD = {"ipm": _ipm_forward, "qpax": _qpax_forward, "jaxopt_osqp": _jaxopt_r
 # implicit-KKT reverse mode
 
 
-def _kkt_vjp(H, C, d, x, s, z, gx, gs, gz, kind, n_al: int = 4):
+def _kkt_vjp(H, C, d, x, s, z, gx, gs, gz, kind, n_al: int = _N_AL):
     """VJP of (x, s, z) by implicit differentiation of the KKT conditions (see module docstring).
 
     Rows are equilibrated; rows whose weight w = z/s exceeds w_cap (see `_wcap`) are treated as active equalities C_i v = g_z,i, solved by a few augmented-Lagrangian passes

@@ -10,7 +10,7 @@ import clarabel
 import pytest
 import scipy.sparse as sp
 
-from covg_jax import controller as ctl, kinematics as kin, mpc, qp, sim
+from covg_jax import controller as ctl, kinematics as kin, mpc, qp, qp_problems, sim
 from covg_jax.config import replace, resolve_config
 from covg_jax.scene_sampler import sample_scenes
 
@@ -20,32 +20,12 @@ LIM = kin.Limits.from_config(CFG.robot, DT)
 
 
 def _random_context(key, scene):
-    """A controller state and observation at a jittered pose of a random scene."""
-    k = jax.random.split(key, 6)
-    x = scene.start_state + jnp.array([0.3, 0.3, 0.2, 0.1, 0.05]) * jax.random.normal(k[0], (5,), DT)
-    obs, _ = sim.sense(CFG, scene, x, jnp.zeros((), DT), k[1])
-    params = ctl.init_params(CFG, DT)
-    cs = ctl.init_state(CFG, params, obs, DT)
-    u_last = jax.random.uniform(k[2], (4,), DT, LIM.u_min, LIM.u_max)
-    plan = jax.random.uniform(k[3], (CFG.controller.horizon, 4), DT, LIM.u_min, LIM.u_max)
-    Z = jax.random.uniform(k[4], (4,), DT, 2.0, 9.0)
-    cs = cs.replace(u_last=u_last, plan=plan, plan_ok=jnp.asarray(True), depth=cs.depth.replace(Z=Z),
-                    delta_filtered=0.3 * jax.random.normal(k[5], (), DT))
-    return params, cs, obs
+    return qp_problems.random_context(CFG, key, scene, DT)
 
 
 @functools.lru_cache(maxsize=1)
 def assembled_problems(n=1000):
-    scenes = sample_scenes(jax.random.PRNGKey(7), CFG, n, DT)
-    keys = jax.random.split(jax.random.PRNGKey(8), n)
-
-    @jax.jit
-    @jax.vmap
-    def build(key, scene):
-        params, cs, obs = _random_context(key, scene)
-        return ctl.prepare(CFG, params, cs, obs, scene.s_star, scene.Z_star).problem
-
-    return build(keys, scenes)
+    return qp_problems.random_mpc_problems(CFG, n, 7, DT)
 
 
 def _reference(H, f, C, d):
