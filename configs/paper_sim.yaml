@@ -145,7 +145,8 @@ sim:
   stall_time: 5.0
   stall_speed: 0.02
   lost_time: 1.0
+  goal_radius: 1.0
   end_on_success: true
   chunk_size: 256
-  batching: vmap
+  batching: map             # lax.map(batch_size=map_batch) inside a chunk: ~2x vmap for the QP here (bench_qp)
   map_batch: 8

@@ -64,7 +64,15 @@ def _dtype(args):
 def _cmd_sweep(args) -> int:
     from . import sweep
 
+    from . import controllers
+    from .config import replace
+
     cfg = resolve_config(args.config)
+    if args.scenes < 1:
+        raise ConfigError("--scenes", args.scenes, "must be >= 1")
+    if args.steps is not None:
+        cfg = replace(cfg, **{"sim.steps": args.steps})
+    controllers.configure(cfg, args.controller)  # unknown names fail here, before any compilation
     dtype = _dtype(args)
     summary = sweep.run_sweep(
         cfg, scenes=args.scenes, seed=args.seed, out_dir=args.out, controller=args.controller, fixed=args.fixed_scene, dtype=dtype,
@@ -82,6 +90,10 @@ def _cmd_run(args) -> int:
     from .scene import scene_from_config
 
     cfg = controllers.configure(resolve_config(args.config), args.controller)
+    if args.steps is not None:
+        from .config import replace
+
+        cfg = replace(cfg, **{"sim.steps": args.steps})
     dtype = _dtype(args)
     scene = scene_from_config(cfg, dtype)
     params = ctl.init_params(cfg, dtype)
@@ -118,7 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("config", nargs="?", default="paper_sim")
     w.add_argument("--scenes", type=int, default=64)
     w.add_argument("--seed", type=int, default=0)
-    w.add_argument("--controller", choices=NAMES, default=None, help="default: controller.name of the config")
+    w.add_argument("--controller", default=None, help=f"one of {', '.join(NAMES)} (default: controller.name of the config)")
+    w.add_argument("--steps", type=int, default=None, help="override sim.steps")
     w.add_argument("--out", default="out/sweep")
     w.add_argument("--fixed-scene", action="store_true", help="the configured scene with jittered start poses, not random scenes")
     w.add_argument("--float64", action="store_true", help="run in float64 (default float32)")
@@ -128,7 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="one episode of the configured scene, with figures")
     r.add_argument("config", nargs="?", default="paper_sim")
-    r.add_argument("--controller", choices=NAMES, default=None)
+    r.add_argument("--controller", default=None, help=f"one of {', '.join(NAMES)}")
+    r.add_argument("--steps", type=int, default=None, help="override sim.steps")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--out", default="out/run")
     r.add_argument("--float64", action="store_true")
@@ -143,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("interrupted: no outputs written", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -345,9 +345,10 @@ class SimConfig:
     stall_time: float = _f(5.0, gt=0.0)  # base slower than stall_speed this long (s), error above success_px
     stall_speed: float = _f(0.02, ge=0.0)  # m/s
     lost_time: float = _f(1.0, gt=0.0)  # a feature outside the image this long (s): target lost
+    goal_radius: float = _f(1.0, gt=0.0)  # "target region": base within this distance (m) of the desired pose at the end
     end_on_success: bool = True  # False: keep tracking after success (moving targets)
     chunk_size: int = _f(256, ge=1)  # scenes per jitted batch in sweeps (bounds memory)
-    batching: str = _f("vmap", choices=("vmap", "map"))  # vmap, or lax.map(batch_size=map_batch) inside a chunk
+    batching: str = _f("map", choices=("vmap", "map"))  # vmap, or lax.map(batch_size=map_batch) inside a chunk
     map_batch: int = _f(8, ge=1)
 
 

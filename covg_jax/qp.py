@@ -90,7 +90,7 @@ class QPSettings:
     # solved when the relative primal residual and max(s*z)/cost scale are <= tol and the relative
     # dual residual is <= dual_tol (the dual residual of an interior point stalls near 1e-9 from
     # round-off in the ill-conditioned normal equations while x keeps converging)
-    tol: float = struct.field(pytree_node=False, default=1e-10)
+    tol: float = struct.field(pytree_node=False, default=1e-11)
     dual_tol: float = struct.field(pytree_node=False, default=1e-8)
     # status INFEASIBLE when max_i (C_i x - d_i)/|C_i| > violation_tol * (1 + max_i |d_i|/|C_i|)
     violation_tol: float = struct.field(pytree_node=False, default=1e-6)
@@ -220,14 +220,20 @@ def _is_f32(dtype) -> bool:
     return jnp.finfo(dtype).bits <= 32
 
 
+def _tol_floor(dtype) -> float:
+    """Smallest tolerance the status (and the polish) can meet: 1e5 eps in float64 (~2e-11, the
+    round-off of the active-set polish, see `_wcap`); 10 sqrt(eps) ~ 3.5e-3 in float32, where
+    slacks and duals are floored at sqrt(eps), so max(s*z) cannot go below ~sqrt(eps) |z|."""
+    eps = float(jnp.finfo(dtype).eps)
+    return 10.0 * eps**0.5 if _is_f32(dtype) else 10.0 * eps * min(1e4, eps ** (-1.0 / 3.0))
+
+
 def _tolerances(dtype, settings: QPSettings):
-    """(tol, dual_tol, violation_tol) used for the status.  In float32 slacks and duals are floored
-    at sqrt(eps), so max(s*z) cannot go below ~sqrt(eps) |z|: the tolerances are floored at
-    10 sqrt(eps) ~ 3.5e-3 (violation: sqrt(eps) ~ 3.5e-4)."""
-    if _is_f32(dtype):
-        r = float(jnp.finfo(dtype).eps) ** 0.5
-        return max(settings.tol, 10 * r), max(settings.dual_tol, 10 * r), max(settings.violation_tol, r)
-    return settings.tol, settings.dual_tol, settings.violation_tol
+    """(tol, dual_tol, violation_tol) used for the status: the settings floored at `_tol_floor`
+    (violation_tol in float32 at sqrt(eps) ~ 3.5e-4)."""
+    fl = _tol_floor(dtype)
+    vfl = float(jnp.finfo(dtype).eps) ** 0.5 if _is_f32(dtype) else 0.0
+    return max(settings.tol, fl), max(settings.dual_tol, fl), max(settings.violation_tol, vfl)
 
 
 def _assess(H, f, C, d, x, s, z, iterations, settings: QPSettings) -> QPSolution:
@@ -412,7 +418,7 @@ def _wcap(H):
     return hscale * min(1e4, float(jnp.finfo(H.dtype).eps) ** (-1.0 / 3.0)), hscale
 
 
-_N_AL = 6  # augmented-Lagrangian passes in the polish and in the backward pass
+_N_AL = 10  # augmented-Lagrangian passes in the polish and in the backward pass
 
 
 def _polish(H, f, Cs, ds, x, s, z, settings: QPSettings, n_al: int = _N_AL):
@@ -420,9 +426,9 @@ def _polish(H, f, Cs, ds, x, s, z, settings: QPSettings, n_al: int = _N_AL):
 
     Guess the active set A = {z_i > s_i}, solve the equality-constrained QP on A by a few
     augmented-Lagrangian passes on one factorisation of H + w_cap C_A^T C_A, and keep the result
-    only if its KKT residual (violation of C x <= d, |C_A x - d_A|, stationarity, negative z_A) is
-    no larger than the interior-point iterate's (primal, dual, max s*z), or than max(tol,
-    10 eps w_cap/|H|); otherwise keep the iterate.  Removes the O(mu / z) error of active rows' slacks, so x is
+    only if its KKT residual (violation of C x <= d, |C_A x - d_A|, negative z_A against tol;
+    stationarity against dual_tol) meets the tolerances or is no larger than the interior-point
+    iterate's (tolerances floored by `_tol_floor`); otherwise keep the iterate.  Removes the O(mu / z) error of active rows' slacks, so x is
     accurate to round-off once the active set is identified.
     """
     dtype = H.dtype
@@ -442,21 +448,22 @@ def _polish(H, f, Cs, ds, x, s, z, settings: QPSettings, n_al: int = _N_AL):
     r = ds - Cs @ xp
     pscale = 1.0 + jnp.max(jnp.abs(ds), initial=0.0)
     cscale = 1.0 + jnp.maximum(jnp.max(jnp.abs(f), initial=0.0), jnp.max(jnp.abs(H @ xp), initial=0.0))
+    tol_p, tol_d, _ = _tolerances(dtype, settings)
+    # merits normalised by the tolerances the status uses
     merit_pol = jnp.maximum(
         jnp.maximum(
             jnp.max(jnp.where(act, jnp.abs(r), jnp.maximum(-r, 0.0)), initial=0.0) / pscale,
-            jnp.max(jnp.abs(H @ xp + f + Cs.T @ lam)) / cscale,
-        ),
-        jnp.max(jnp.maximum(-lam, 0.0), initial=0.0) / cscale,
+            jnp.max(jnp.maximum(-lam, 0.0), initial=0.0) / cscale,
+        )
+        / tol_p,
+        jnp.max(jnp.abs(H @ xp + f + Cs.T @ lam)) / cscale / tol_d,
     )
     rp_i, rd_i, cp_i, _ = _measures(H, f, Cs, ds, x, s, z, jnp.ones_like(ds))
-    merit_ipm = jnp.maximum(jnp.maximum(rp_i, rd_i), cp_i)
-    # the polish's own round-off level is ~ eps * w_cap / hscale
-    polish_floor = 10.0 * float(jnp.finfo(dtype).eps) * min(1e4, float(jnp.finfo(dtype).eps) ** (-1.0 / 3.0))
+    merit_ipm = jnp.maximum(jnp.maximum(rp_i, cp_i) / tol_p, rd_i / tol_d)
     ok = (
         jnp.all(jnp.isfinite(xp))
         & jnp.all(jnp.isfinite(lam))
-        & (merit_pol <= jnp.maximum(merit_ipm, jnp.maximum(settings.tol, polish_floor)))
+        & (merit_pol <= jnp.maximum(merit_ipm, 1.0))
     )
     sp = jnp.where(act, 0.0, jnp.maximum(r, 0.0))
     zp = jnp.maximum(lam, 0.0)

@@ -83,6 +83,8 @@ class EpisodeMetrics:
     rmse_px: Array  # RMS over active steps and coordinates
     final_error_px: Array  # RMS at the end
     time_to_success_s: Array  # inf if never
+    goal_distance_m: Array  # base distance to the desired pose at the end (moves with a moving target)
+    reached_goal: Array  # goal_distance_m <= sim.goal_radius ("target region")
     path_length_m: Array
     control_effort: Array  # sum_k ||u_k||^2 dt
     valid: Array  # scene was a valid draw
@@ -196,6 +198,11 @@ def _metrics(cfg: Config, scene: Scene, head, outs, carry) -> EpisodeMetrics:
     seg = jnp.linalg.norm(jnp.diff(path, axis=0) + 0.0, axis=-1)
     failed = (info.flags & ctl.FLAG_QP_FAILED) > 0
     last = jnp.maximum(jnp.sum(active.astype(jnp.int32)) - 1, 0)
+    t_end = (last + 1).astype(xs.dtype) * dt
+    from .scene import target_offset
+
+    goal_xy = scene.desired_state[:2] + target_offset(scene, t_end)[:2]
+    goal_dist = jnp.linalg.norm(xs[last, :2] - goal_xy)
     return EpisodeMetrics(
         success=ev.success,
         collision=ev.collision,
@@ -209,6 +216,8 @@ def _metrics(cfg: Config, scene: Scene, head, outs, carry) -> EpisodeMetrics:
         rmse_px=jnp.sqrt(jnp.sum(act * err2) / n_act),
         final_error_px=jnp.sqrt(err2[last]),
         time_to_success_s=ev.t_success,
+        goal_distance_m=goal_dist,
+        reached_goal=goal_dist <= cfg.sim.goal_radius,
         path_length_m=jnp.sum(act * seg),
         control_effort=jnp.sum(act * jnp.sum(us**2, axis=-1)) * dt,
         valid=scene.valid,
@@ -259,6 +268,7 @@ def scene_mesh(devices=None):
     return jax.sharding.Mesh(np.asarray(devices), ("scenes",))
 
 
+@functools.lru_cache(maxsize=16)
 def make_batch_fn(cfg: Config, steps: int, mesh=None):
     """A jitted ``(params, scenes, keys) -> EpisodeMetrics`` for one chunk, sharded over ``mesh``
     along the scene axis (replicated params). The chunk size must divide by the device count."""
@@ -278,6 +288,9 @@ def pad_to(tree, n: int):
         return a if extra == 0 else jnp.concatenate([a, jnp.repeat(a[-1:], extra, axis=0)], axis=0)
 
     return jax.tree_util.tree_map(pad, tree)
+
+
+_COMPILED: dict = {}  # compiled chunk functions, by (function, shapes): a second sweep does not recompile
 
 
 def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None = None, mesh=None, progress=None, timings=None):
@@ -302,7 +315,11 @@ def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None
         ks = pad_to(sl(keys), chunk)
         if compiled is None:
             t0 = time.perf_counter()
-            compiled = fn.lower(params, sc, ks).compile()
+            sig = (fn, chunk, str(jax.tree_util.tree_structure((params, sc))),
+                   tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves((params, sc, ks))))
+            compiled = _COMPILED.get(sig)
+            if compiled is None:
+                compiled = _COMPILED[sig] = fn.lower(params, sc, ks).compile()
             t_compile = time.perf_counter() - t0
         t0 = time.perf_counter()
         out = compiled(params, sc, ks)

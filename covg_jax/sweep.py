@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import shutil
 import time
 from pathlib import Path
 
@@ -19,13 +21,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import controller as ctl, controllers, sim
-from .config import Config
+from .config import Config, ConfigError
 from .scene import Scene, point_gimbal, scene_from_config
 from .scene_sampler import sample_scenes
 
 CSV_FIELDS = (
     "scene", "valid", "success", "collision", "stall", "lost", "steps", "fov_violation_steps", "qp_failures",
-    "min_clearance_m", "rmse_px", "final_error_px", "time_to_success_s", "path_length_m", "control_effort",
+    "min_clearance_m", "rmse_px", "final_error_px", "time_to_success_s", "goal_distance_m", "reached_goal", "path_length_m",
+    "control_effort",
 )
 
 
@@ -67,6 +70,7 @@ def summarize(cfg: Config, metrics: sim.EpisodeMetrics, seed: int, timings: dict
         "collision_rate": rate(m.collision),
         "stall_rate": rate(m.stall),
         "lost_rate": rate(m.lost),
+        "reached_goal_rate": rate(m.reached_goal),
         "fov_violation_rate": float(np.asarray(m.fov_violation_steps, float)[valid].sum() / tot_steps),
         "qp_failure_rate": float(np.asarray(m.qp_failures, float)[valid].sum() / max(float(np.asarray(m.qp_solves, float)[valid].sum()), 1.0)),
         "min_clearance_m": float(np.min(np.asarray(m.min_clearance_m)[valid])) if n else float("nan"),
@@ -106,7 +110,14 @@ def run_sweep(
     plot_episodes: int = 8,
     params: ctl.ControllerParams | None = None,
 ) -> dict:
-    """Run the sweep; write ``per_scene.csv``, ``summary.json`` and figures to ``out_dir``."""
+    """Run the sweep; write ``per_scene.csv``, ``summary.json`` and figures to ``out_dir``.
+
+    Outputs are written to a hidden partial folder beside ``out_dir`` and moved into place in one
+    rename at the end: an interrupted sweep (Ctrl-C, a crash) leaves the previous complete outputs
+    or none, never a half-written set.
+    """
+    if scenes < 1:
+        raise ConfigError("--scenes", scenes, "must be >= 1")
     t_start = time.perf_counter()
     cfg = controllers.configure(cfg, controller)
     params = ctl.init_params(cfg, dtype) if params is None else params
@@ -124,23 +135,40 @@ def run_sweep(
         if bar is not None:
             bar.update(done - bar.n)
 
-    metrics = sim.run_batch(cfg, params, sc, keys, mesh=mesh, progress=tick, timings=timings)
-    if bar is not None:
-        bar.close()
+    try:
+        metrics = sim.run_batch(cfg, params, sc, keys, mesh=mesh, progress=tick, timings=timings)
+    finally:
+        if bar is not None:
+            bar.close()
     timings["wall_s"] = time.perf_counter() - t_start
     summary = summarize(cfg, metrics, seed, timings, mesh.size)
-    if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        write_csv(out / "per_scene.csv", metrics)
+    if out_dir is None:
+        return summary
+    out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if partial.exists():
+        shutil.rmtree(partial)
+    partial.mkdir()
+    try:
+        write_csv(partial / "per_scene.csv", metrics)
         k = min(plot_episodes, scenes)
         if k > 0:
             from . import plots
 
             sub = jax.tree_util.tree_map(lambda a: a[:k], sc)
             trajs, _ = jax.vmap(lambda s, kk: sim.rollout(cfg, params, s, kk))(sub, keys[:k])
-            plots.sweep_figures(cfg, sub, trajs, metrics, out, shared_obstacles=fixed)
-        timings["wall_s"] = time.perf_counter() - t_start
-        summary["wall_s"] = timings["wall_s"]
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+            plots.sweep_figures(cfg, sub, trajs, metrics, partial, shared_obstacles=fixed)
+        summary["wall_s"] = time.perf_counter() - t_start
+        (partial / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        if out.exists():
+            old = out.parent / f".{out.name}.old-{os.getpid()}"
+            out.rename(old)
+            partial.rename(out)
+            shutil.rmtree(old)
+        else:
+            partial.rename(out)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
     return summary

@@ -27,7 +27,7 @@ from covg_jax.qp_problems import random_mpc_problems  # noqa: E402
 SETTINGS = {
     "ipm": qp.QPSettings(backend="ipm", max_iter=30, tol=1e-11),
     "qpax": qp.QPSettings(backend="qpax", max_iter=50, tol=1e-8),
-    "jaxopt_osqp": qp.QPSettings(backend="jaxopt_osqp", max_iter=4000, tol=1e-6),
+    "jaxopt_osqp": qp.QPSettings(backend="jaxopt_osqp", max_iter=1000, tol=1e-6),
 }
 
 
@@ -57,6 +57,7 @@ def main():
     ap.add_argument("--problems", type=int, default=256)
     ap.add_argument("--config", default="paper_sim")
     ap.add_argument("--grad-problems", type=int, default=4)
+    ap.add_argument("--backends", default="ipm,qpax,jaxopt_osqp", help="comma-separated subset")
     args = ap.parse_args()
     cfg = resolve_config(args.config)
     probs = random_mpc_problems(cfg, args.problems)
@@ -69,7 +70,9 @@ def main():
            "clarabel_python_loop_problems_per_s": round(args.problems / ref_s, 1)}
     print(f"{'backend':12s} {'max err':>9s} {'med err':>9s} {'viol':>8s} {'iters':>6s} {'vmap p/s':>9s} {'map8 p/s':>9s} {'1-prob ms':>9s} {'grad rel err':>12s}")
     rng = np.random.default_rng(0)
-    for name, st in SETTINGS.items():
+    names = args.backends.split(",")
+    for name in names:
+        st = SETTINGS[name]
         solve1 = jax.jit(lambda H, f, C, d, st=st: qp.solve(H, f, C, d, st))
         vm = jax.jit(jax.vmap(lambda H, f, C, d, st=st: qp.solve(H, f, C, d, st)))
         mp = jax.jit(lambda H, f, C, d, st=st: jax.lax.map(lambda a: qp.solve(*a, settings=st), (H, f, C, d), batch_size=8))
@@ -104,9 +107,10 @@ def main():
             f"{name}_single_ms": round(1e3 * t_1, 3),
             f"{name}_grad_max_rel_err": float(f"{gerr:.3e}"),
         })
-    best_other = max(out["qpax_vmap_problems_per_s"], out["jaxopt_osqp_vmap_problems_per_s"])
-    out["ratio_ipm_vmap_vs_best_other"] = round(out["ipm_vmap_problems_per_s"] / best_other, 2)
-    out["ratio_ipm_vmap_vs_jaxopt_osqp"] = round(out["ipm_vmap_problems_per_s"] / out["jaxopt_osqp_vmap_problems_per_s"], 2)
+    for other in ("qpax", "jaxopt_osqp"):
+        if "ipm" in names and other in names:
+            out[f"ratio_ipm_map8_vs_{other}_best"] = round(
+                out["ipm_map8_problems_per_s"] / max(out[f"{other}_vmap_problems_per_s"], out[f"{other}_map8_problems_per_s"]), 2)
     print(json.dumps(out))
 
 

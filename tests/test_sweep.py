@@ -93,3 +93,53 @@ def test_sharded_equals_unsharded():
     for field, diff in res["max_abs_diff"].items():
         tol = 0.0 if field in ("steps", "success", "collision") else 1e-4
         assert diff <= tol, (field, diff)
+
+
+def test_same_seed_same_csv_different_seed_different_scenes(tmp_path):
+    kw = dict(scenes=3, fixed=False, progress=False, plot_episodes=0)
+    sweep.run_sweep(CFG, seed=5, out_dir=tmp_path / "a", **kw)
+    sweep.run_sweep(CFG, seed=5, out_dir=tmp_path / "b", **kw)
+    assert (tmp_path / "a" / "per_scene.csv").read_text() == (tmp_path / "b" / "per_scene.csv").read_text()
+    s5 = sweep.make_scenes(CFG, 3, 5, fixed=False)
+    s6 = sweep.make_scenes(CFG, 3, 6, fixed=False)
+    assert not np.allclose(np.asarray(s5.start_state), np.asarray(s6.start_state))
+
+
+def test_interrupted_sweep_leaves_previous_outputs_or_none(tmp_path, monkeypatch):
+    from covg_jax import plots
+
+    out = tmp_path / "sweep"
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(plots, "sweep_figures", boom)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(CFG, scenes=2, out_dir=out, progress=False, plot_episodes=1)
+    assert not out.exists() and not list(tmp_path.iterdir())  # nothing, not even a partial folder
+    monkeypatch.undo()
+    sweep.run_sweep(CFG, scenes=2, out_dir=out, progress=False, plot_episodes=0)
+    before = (out / "summary.json").read_text()
+    monkeypatch.setattr(plots, "sweep_figures", boom)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(CFG, scenes=2, seed=9, out_dir=out, progress=False, plot_episodes=1)
+    assert (out / "summary.json").read_text() == before  # the previous complete outputs survive
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sweep"]
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["sweep", "paper_sim", "--scenes", "0"], "--scenes: must be >= 1"),
+        (["sweep", "paper_sim", "--controller", "pid"], "controller.name: unknown controller"),
+        (["sweep", "no_such.yaml"], "cannot read"),
+        (["run", "paper_sim", "--controller", "pid"], "controller.name: unknown controller"),
+    ],
+)
+def test_cli_errors_are_one_line_and_nonzero(argv, needle, capsys, tmp_path):
+    from covg_jax import cli
+
+    assert cli.main(argv + ["--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "o").exists()
