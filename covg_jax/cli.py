@@ -104,6 +104,7 @@ def _cmd_run(args) -> int:
         "controller": cfg.controller.name, "outcome": outcome, "steps": int(m.steps),
         "final_error_px": float(m.final_error_px), "rmse_px": float(m.rmse_px),
         "min_clearance_m": float(m.min_clearance_m), "path_length_m": float(m.path_length_m),
+        "goal_distance_m": float(m.goal_distance_m), "reached_goal_region": bool(m.reached_goal),
         "qp_failures": int(m.qp_failures), "fov_violation_steps": int(m.fov_violation_steps),
     }, indent=2))
     print("wrote " + ", ".join(str(p) for p in paths))
