@@ -15,9 +15,10 @@ Backends (``QPSettings.backend``, static):
   The stopping test uses the largest complementarity product ``max(s * z)``, not the mean.
   Rows of C are equilibrated to unit norm internally.  The normal-equation matrix
   ``H + C^T diag(z/s) C`` is factorised by ``linear_solver``: ``"chol_jnp"`` (default: a blocked,
-  recursive Cholesky with triangular inverse in plain jnp matmuls -- no LAPACK custom call, which
-  DESIGN.md found to hang inside sharded loops), ``"chol_lapack"`` (``jnp.linalg.cholesky`` +
-  ``cho_solve``) or ``"lu"`` (``jnp.linalg.solve``).
+  recursive Cholesky with triangular inverse in plain jnp ops -- no LAPACK custom call, which
+  DESIGN.md found to hang inside sharded loops), ``"chol_loop"`` (column fori loop),
+  ``"chol_lapack"`` (``cho_factor`` + ``cho_solve``) or ``"lu"`` (``jnp.linalg.solve``).
+  In float64 it ends with an active-set polish (`_polish`), kept only if it passes the KKT test.
 * ``"qpax"``: ``qpax.solve_qp`` (interior point, while loop).
 * ``"jaxopt_osqp"``: ``jaxopt.OSQP`` (ADMM, while loop); imported lazily, its deprecation warning
   silenced on that import only.
@@ -26,7 +27,8 @@ Gradients (reverse mode only, ``jax.custom_vjp``): implicit differentiation of t
     H x + f + C^T z = 0,    z_i (C_i x - d_i) = 0
 at the returned solution, for every backend (``diff="kkt"``).  The adjoint system reduces to one
 n x n solve with ``K = H + C^T diag(w) C`` where ``w = z / s`` (large on active rows, ~0 on inactive
-ones), i.e. the same matrix as the interior point's normal equations:
+ones), i.e. the same matrix as the interior point's normal equations (in `_kkt_vjp` rows with
+z > s are handled as equalities by augmented-Lagrangian passes on capped weights):
     K v = g_x + C^T (w g_z)   (g_x, g_z: cotangents of x and z; a cotangent of s = d - C x is
                                folded into g_x and d)
     u = w (C v - g_z)
@@ -78,7 +80,7 @@ def status_name(code) -> str:
 
 
 _BACKENDS = ("ipm", "qpax", "jaxopt_osqp")
-_LINEAR_SOLVERS = ("chol_jnp", "chol_lapack", "lu")
+_LINEAR_SOLVERS = ("chol_jnp", "chol_loop", "chol_lapack", "lu")
 
 
 @struct.dataclass
@@ -128,56 +130,58 @@ class QPSolution:
 # ----------------------------------------------------------------------------------------------
 # dense SPD linear algebra in plain jnp (no LAPACK custom calls)
 
-_LEAF = 8
+_LEAF = 16
 
 
-def _chol_leaf(A):
-    """Unrolled Cholesky of a small SPD block; returns (L, L^{-1})."""
-    k = A.shape[-1]
+def _chol_inv_loop(A):
+    """Column-by-column Cholesky and row-by-row L^{-1} in two fori_loops: compiles in a fraction
+    of a second and is the fastest for one problem; 2-3x slower than `_chol_inv` under vmap."""
+    n = A.shape[-1]
     tiny = jnp.finfo(A.dtype).tiny ** 0.5
-    cols = []
-    for j in range(k):
-        v = A[:, j]
-        if j:
-            Lp = jnp.stack(cols, axis=1)  # (k, j)
-            v = v - Lp @ Lp[j]
+    idx = jnp.arange(n)
+
+    def cbody(j, L):
+        v = A[:, j] - L @ L[j, :]
         piv = jnp.sqrt(jnp.maximum(v[j], tiny))
-        mask = jnp.arange(k) > j
-        col = jnp.where(mask, v / piv, 0.0).at[j].set(piv)
-        cols.append(col)
-    L = jnp.stack(cols, axis=1)
-    # forward substitution for L^{-1}, row by row
-    eye = jnp.eye(k, dtype=A.dtype)
-    rows = []
-    for j in range(k):
-        r = eye[j]
-        if j:
-            X = jnp.stack(rows, axis=0)  # (j, k)
-            r = r - L[j, :j] @ X
-        rows.append(r / L[j, j])
-    Linv = jnp.stack(rows, axis=0)
-    return L, Linv
+        col = jnp.where(idx > j, v / piv, 0.0)
+        return L.at[:, j].set(jnp.where(idx == j, piv, col))
+
+    L = jax.lax.fori_loop(0, n, cbody, jnp.zeros_like(A))
+    eye = jnp.eye(n, dtype=A.dtype)
+
+    def ibody(j, X):
+        return X.at[j, :].set((eye[j] - L[j, :] @ X) / L[j, j])
+
+    return L, jax.lax.fori_loop(0, n, ibody, jnp.zeros_like(A))
 
 
 def _chol_inv(A):
-    """Blocked recursive Cholesky A = L L^T with the inverse factor L^{-1}, in jnp matmuls."""
+    """Blocked recursive Cholesky A = L L^T with the inverse factor L^{-1}: jnp matmuls between
+    blocks, `_chol_inv_loop` on blocks of <= 16 (measured: vmaps ~2x faster than the plain loop
+    version, compiles in ~1 s instead of ~4 s for fully unrolled leaves)."""
     n = A.shape[-1]
     if n <= _LEAF:
-        return _chol_leaf(A)
+        return _chol_inv_loop(A)
     h = n // 2
     A11, A21, A22 = A[:h, :h], A[h:, :h], A[h:, h:]
     L11, L11i = _chol_inv(A11)
     L21 = A21 @ L11i.T
     L22, L22i = _chol_inv(A22 - L21 @ L21.T)
     z = jnp.zeros((h, n - h), A.dtype)
-    L = jnp.block([[L11, z], [L21, L22]])
-    Li = jnp.block([[L11i, z], [-(L22i @ (L21 @ L11i)), L22i]])
+    L = jnp.concatenate([jnp.concatenate([L11, z], 1), jnp.concatenate([L21, L22], 1)], 0)
+    Li = jnp.concatenate(
+        [jnp.concatenate([L11i, z], 1), jnp.concatenate([-(L22i @ (L21 @ L11i)), L22i], 1)], 0
+    )
     return L, Li
 
 
-def _factor(K, kind: str):
+def _factor(K, kind: str, hot: bool = False):
+    """Factorise SPD K for `_fsolve`.  hot: the call inside the interior-point loop gets the
+    blocked `_chol_inv` (vmaps fastest, compiles slower); one-off factorisations the loop one."""
     if kind == "chol_jnp":
-        return _chol_inv(K)[1]
+        return (_chol_inv(K) if hot else _chol_inv_loop(K))[1]
+    if kind == "chol_loop":
+        return _chol_inv_loop(K)[1]
     if kind == "chol_lapack":
         return jax.scipy.linalg.cho_factor(K, lower=True)
     if kind == "lu":
@@ -186,7 +190,7 @@ def _factor(K, kind: str):
 
 
 def _fsolve(F, b, kind: str):
-    if kind == "chol_jnp":
+    if kind in ("chol_jnp", "chol_loop"):
         return F.T @ (F @ b)
     if kind == "chol_lapack":
         return jax.scipy.linalg.cho_solve(F, b)
@@ -346,7 +350,7 @@ def _ipm_forward(H, f, C, d, warm_x, settings: QPSettings):
         rp = Cs @ x + s - ds
         w = z / s
         K = H + (Cs.T * w) @ Cs + reg * jnp.eye(n, dtype=dtype)
-        F = _factor(K, ls)
+        F = _factor(K, ls, hot=True)
 
         def newton(r3):  # z ds + s dz = r3
             rhs = -rd - Cs.T @ (r3 / s + w * rp)
@@ -415,10 +419,33 @@ def _wcap(H):
     each, sigma the smallest singular value of the active rows), small enough that the round-off of
     K = H + w_cap C_A^T C_A (~ eps w_cap) stays near 1e-12 (f64).  w_cap = |H| min(1e4, eps^-1/3)."""
     hscale = 1.0 + jnp.max(jnp.abs(jnp.diag(H)))
-    return hscale * min(1e4, float(jnp.finfo(H.dtype).eps) ** (-1.0 / 3.0)), hscale
+    eps = float(jnp.finfo(H.dtype).eps)
+    return hscale * (eps**-0.5 if _is_f32(H.dtype) else min(1e4, eps ** (-1.0 / 3.0))), hscale
 
 
 _N_AL = 10  # augmented-Lagrangian passes in the polish and in the backward pass
+
+
+def _al_passes(F, kind, rhs0, Cn, act, wcap, target, n_al):
+    """Augmented-Lagrangian passes for  C_A v = target_A  on top of  K v = rhs0 - C_A^T lam
+    (K = H + w_cap C_A^T C_A + ..., factorised in F).  Returns the (v, lam) of the pass with the
+    smallest active-row residual, so that round-off (float32) cannot make it diverge."""
+    lam = jnp.zeros_like(target)
+    best_v, best_lam, best_r = None, None, None
+    for _ in range(n_al):
+        v = _fsolve(F, rhs0 - Cn.T @ lam, kind)
+        res = jnp.where(act, Cn @ v - target, 0.0)
+        lam_new = jnp.where(act, lam + wcap * res, 0.0)
+        r = jnp.max(jnp.abs(res), initial=0.0)
+        if best_v is None:
+            best_v, best_lam, best_r = v, lam_new, r
+        else:
+            better = r < best_r
+            best_v = jnp.where(better, v, best_v)
+            best_lam = jnp.where(better, lam_new, best_lam)
+            best_r = jnp.minimum(r, best_r)
+        lam = lam_new
+    return best_v, best_lam
 
 
 def _polish(H, f, Cs, ds, x, s, z, settings: QPSettings, n_al: int = _N_AL):
@@ -440,11 +467,7 @@ def _polish(H, f, Cs, ds, x, s, z, settings: QPSettings, n_al: int = _N_AL):
     K = H + (Cs.T * wa) @ Cs + reg * jnp.eye(n, dtype=dtype)
     F = _factor(K, settings.linear_solver)
     rhs0 = -f + Cs.T @ (wa * ds)
-    lam = jnp.zeros_like(z)
-    xp = x
-    for _ in range(n_al):
-        xp = _fsolve(F, rhs0 - Cs.T @ lam, settings.linear_solver)
-        lam = jnp.where(act, lam + wcap * (Cs @ xp - ds), 0.0)
+    xp, lam = _al_passes(F, settings.linear_solver, rhs0, Cs, act, wcap, ds, n_al)
     r = ds - Cs @ xp
     pscale = 1.0 + jnp.max(jnp.abs(ds), initial=0.0)
     cscale = 1.0 + jnp.maximum(jnp.max(jnp.abs(f), initial=0.0), jnp.max(jnp.abs(H @ xp), initial=0.0))
@@ -522,9 +545,10 @@ _FORWARD = {"ipm": _ipm_forward, "qpax": _qpax_forward, "jaxopt_osqp": _jaxopt_r
 def _kkt_vjp(H, C, d, x, s, z, gx, gs, gz, kind, n_al: int = _N_AL):
     """VJP of (x, s, z) by implicit differentiation of the KKT conditions (see module docstring).
 
-    Rows are equilibrated; rows whose weight w = z/s exceeds w_cap (see `_wcap`) are treated as active equalities C_i v = g_z,i, solved by a few augmented-Lagrangian passes
-    on the capped matrix K = H + C^T diag(min(w, w_cap)) C -- the weights of an interior point
-    solution reach 1e14 and more, and K with those is too ill-conditioned for accurate gradients.
+    Rows are equilibrated; rows with z_i > s_i (weight w = z/s > 1) are treated as active
+    equalities C_i v = g_z,i, solved by a few augmented-Lagrangian passes on the capped matrix
+    K = H + C^T diag(min(w, w_cap)) C (see `_wcap`) -- the weights of an interior point solution
+    reach 1e14 and more, and K with those is too ill-conditioned for accurate gradients.
     """
     dtype = H.dtype
     n = H.shape[0]
@@ -535,17 +559,14 @@ def _kkt_vjp(H, C, d, x, s, z, gx, gs, gz, kind, n_al: int = _N_AL):
     wcap, hscale = _wcap(H)
     w = jnp.maximum(z, 0.0) / jnp.maximum(s, tiny)
     wn = w * rn * rn  # weight of the equilibrated row
-    act = wn >= wcap
+    act = wn > 1.0  # z_i > s_i in equilibrated units: the active set of the solution
     we = jnp.minimum(wn, wcap)
     gzn = gz / rn
     reg = jnp.finfo(dtype).eps * hscale
     K = H + (Cn.T * we) @ Cn + reg * jnp.eye(n, dtype=dtype)
     F = _factor(K, kind)
     rhs0 = gx + Cn.T @ (we * gzn)
-    lam = jnp.zeros_like(z)
-    for _ in range(n_al):
-        v = _fsolve(F, rhs0 - Cn.T @ lam, kind)
-        lam = jnp.where(act, lam + wcap * (Cn @ v - gzn), 0.0)
+    v, lam = _al_passes(F, kind, rhs0, Cn, act, wcap, gzn, n_al)
     un = jnp.where(act, lam, we * (Cn @ v - gzn))
     u = un / rn
     dH = -0.5 * (jnp.outer(v, x) + jnp.outer(x, v))
