@@ -166,19 +166,19 @@ def scan(scene: Scene, base_pose: Array, cfg: LidarConfig, key: Array | None = N
 def sanitize_scan(scan: LidarScan, max_range: float) -> LidarScan:
     """Mask every beam whose range or point is non-finite (NaN / inf) as a no-hit beam.
 
-    Such a beam gets ``range = max_range``, ``hit = False`` and a finite placeholder point
+    Such a beam gets ``range = max_range``, ``hit = False`` and a finite stand-in point
     (``max_range`` along its angle, or the origin if the angle itself is not finite), so a corrupt
     observation never propagates NaN into eq. 9-10. Finite beams are returned unchanged.
     """
     bad = ~jnp.isfinite(scan.ranges) | ~jnp.all(jnp.isfinite(scan.points), axis=-1)
     mr = jnp.asarray(max_range, scan.ranges.dtype)
     ang = jnp.where(jnp.isfinite(scan.angles), scan.angles, 0.0)
-    placeholder = jnp.stack([mr * jnp.cos(ang), mr * jnp.sin(ang)], axis=-1)
+    fill_point = jnp.stack([mr * jnp.cos(ang), mr * jnp.sin(ang)], axis=-1)
     return LidarScan(
         angles=ang,
         ranges=jnp.where(bad, mr, scan.ranges),
         hit=scan.hit & ~bad,
-        points=jnp.where(bad[:, None], placeholder, scan.points),
+        points=jnp.where(bad[:, None], fill_point, scan.points),
     )
 
 
