@@ -309,6 +309,40 @@ class QPConfig:
 
 
 @dataclass(frozen=True)
+class IBVSConfig:
+    """Classical IBVS baseline (baselines/ibvs.py): v_c = -gain L^+ (s - s*), u = J_C^+ v_c."""
+
+    gain: float = _f(0.5, gt=0.0)  # lambda of e_dot = -lambda e, 1/s
+    damping: float = _f(1e-2, ge=0.0)  # mu of the damped pseudo-inverse of L (in normalised units)
+    base_damping: float = _f(1e-3, ge=0.0)  # damping of the J_C pseudo-inverse (twist -> 4 inputs)
+    depth: str = _f("desired", choices=("desired", "constant", "estimated"))  # Z in L: Z*, z_const, or depth.py
+    z_const: float = _f(4.0, gt=0.0)  # used when depth = constant
+
+
+@dataclass(frozen=True)
+class PPCConfig:
+    """Vision-centric prescribed-performance IBVS baseline (paper A ref. [21], baselines/ppc.py)."""
+
+    gain: float = _f(0.5, gt=0.0)  # k of the transformed-error law, 1/s
+    rho_inf: float = _f(0.05, gt=0.0, lt=1.0)  # funnel floor rho_inf (rho_0 = 1): final error <= rho_inf * M
+    decay: float = _f(0.3, gt=0.0)  # l in rho(t) = (rho_0 - rho_inf) exp(-l t) + rho_inf, 1/s
+    damping: float = _f(1e-2, ge=0.0)  # damped pseudo-inverse of the robot's feature Jacobian A
+    z_hat: float = _f(0.0, ge=0.0)  # constant depth in L; 0: the desired depth Z* (ref. [21] needs no estimate)
+    clip: float = _f(0.999, gt=0.0, lt=1.0)  # normalised error xi kept inside (-clip, clip) * M before the log
+
+
+@dataclass(frozen=True)
+class MPCHCConfig:
+    """MPC with hard obstacle constraints (paper A section IV.A, baselines/mpc_hc.py)."""
+
+    sqp_iters: int = _f(3, ge=1)  # SQP iterations per control step (one QP each)
+    num_points: int = _f(12, ge=1)  # obstacle points kept: the nearest lidar hit in each of this many sectors
+    max_point_range: float = _f(3.0, gt=0.0)  # hits farther than this are not constrained (m)
+    trust_v: float = _f(0.3, gt=0.0)  # SQP trust region on each v_i (m/s)
+    trust_omega: float = _f(0.6, gt=0.0)  # ... and on each omega_i (rad/s)
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """CoVG-MPC weights (eq. 11-42); names follow the paper."""
 
@@ -332,6 +366,9 @@ class ControllerConfig:
     adp: ADPConfig = ADPConfig()
     qp: QPConfig = QPConfig()
     depth: DepthConfig = DepthConfig()
+    ibvs: IBVSConfig = IBVSConfig()
+    ppc: PPCConfig = PPCConfig()
+    mpc_hc: MPCHCConfig = MPCHCConfig()
 
 
 @dataclass(frozen=True)

@@ -1,32 +1,89 @@
 """Controllers selectable by name (``--controller NAME``, ``controller.name`` in a config).
 
-CoVG-MPC and its ablations share one step function (``controller.step``); an ablation is a
-config change, so every method runs through the same harness:
+Every controller has the step interface of ``controller.step``::
 
-* ``covg_mpc``: the full method;
+    state = init(cfg, params, obs, dtype)
+    u, state', info = step(cfg, params, state, obs, s_star, Z_star)     # info: controller.StepInfo
+
+so the same harness (``sim``, ``sweep``, ``reproduce``) runs every method. A name is a policy plus
+config overrides:
+
+* ``covg_mpc``: CoVG-MPC, the full method (``controller.py``);
 * ``covg_no_projection``: W_eff with alpha = 1 (no task projection, eq. 25);
 * ``covg_no_vicg``: no VICG heading term (Q_theta = 0, eq. 42);
-* ``covg_no_adp``: fixed terminal matrix (no RBF blend, no TD, eq. 44-47).
+* ``covg_no_adp``: fixed terminal matrix (no RBF blend, no TD, eq. 44-47);
+* ``ibvs``: classical IBVS with the constant desired depth Z* (``baselines/ibvs.py``);
+* ``ibvs_depth_est``: classical IBVS with the online depth estimate;
+* ``ppc_ibvs``: vision-centric prescribed-performance IBVS, paper A ref. [21] (``baselines/ppc.py``);
+* ``mpc_hc``: MPC with hard non-convex obstacle constraints by SQP (``baselines/mpc_hc.py``):
+  CoVG-MPC's weights without VICG (Q_theta = 0), corridor rows and ADP.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Callable
+
 from .config import Config, ConfigError, replace
 
-_ABLATIONS = {
-    "covg_mpc": {},
-    "covg_no_projection": {"controller.alpha": 1.0},
-    "covg_no_vicg": {"controller.q_theta": 0.0},
-    "covg_no_adp": {"controller.adp.enabled": False},
+
+@dataclass(frozen=True)
+class Method:
+    policy: str  # covg | ibvs | ppc | mpc_hc
+    overrides: tuple[tuple[str, object], ...] = ()
+    label: str = ""
+
+
+METHODS: dict[str, Method] = {
+    "covg_mpc": Method("covg", (), "CoVG-MPC"),
+    "covg_no_projection": Method("covg", (("controller.alpha", 1.0),), "CoVG-MPC w/o projection"),
+    "covg_no_vicg": Method("covg", (("controller.q_theta", 0.0),), "CoVG-MPC w/o VICG"),
+    "covg_no_adp": Method("covg", (("controller.adp.enabled", False),), "CoVG-MPC w/o ADP"),
+    "ibvs": Method("ibvs", (("controller.ibvs.depth", "desired"),), "IBVS (Z*)"),
+    "ibvs_depth_est": Method("ibvs", (("controller.ibvs.depth", "estimated"),), "IBVS (estimated Z)"),
+    "ppc_ibvs": Method("ppc", (), "Vision-centric PPC-IBVS [21]"),
+    "mpc_hc": Method(
+        "mpc_hc",
+        (("controller.q_theta", 0.0), ("controller.corridor_speed_limit", False), ("controller.adp.enabled", False)),
+        "MPC-HC",
+    ),
 }
 
-NAMES = tuple(_ABLATIONS)
+NAMES = tuple(METHODS)
+BASELINES = ("ibvs", "ibvs_depth_est", "ppc_ibvs", "mpc_hc")
+ABLATIONS = ("covg_no_projection", "covg_no_vicg", "covg_no_adp")
+
+
+def method(name: str) -> Method:
+    if name not in METHODS:
+        raise ConfigError("controller.name", name, f"unknown controller; choose from {list(NAMES)}")
+    return METHODS[name]
+
+
+def label(name: str) -> str:
+    return method(name).label or name
 
 
 def configure(cfg: Config, name: str | None = None) -> Config:
     """The config that runs controller ``name`` (default: ``cfg.controller.name``)."""
     name = name or cfg.controller.name
-    if name not in _ABLATIONS:
-        raise ConfigError("controller.name", name, f"unknown controller; choose from {list(NAMES)}")
-    cfg = replace(cfg, **_ABLATIONS[name]) if _ABLATIONS[name] else cfg
-    return replace(cfg, **{"controller.name": name})
+    m = method(name)
+    over = dict(m.overrides)
+    over["controller.name"] = name
+    return replace(cfg, **over)
+
+
+def policy(cfg: Config) -> tuple[Callable, Callable]:
+    """``(init, step)`` of the controller ``cfg.controller.name`` (configure the config first)."""
+    kind = method(cfg.controller.name).policy
+    if kind == "covg":
+        from . import controller as ctl
+
+        return ctl.init_state, ctl.step
+    if kind == "ibvs":
+        from .baselines import ibvs as mod
+    elif kind == "ppc":
+        from .baselines import ppc as mod
+    else:
+        from .baselines import mpc_hc as mod
+    return mod.init, mod.step

@@ -152,13 +152,18 @@ def update_events(cfg: Config, ev: Events, t: Array, err: Array, speed: Array, a
 
 
 def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int, controller_step=None):
-    """The scan of one episode; returns per-step outputs and the final carry."""
+    """The scan of one episode; returns per-step outputs and the final carry. The controller is
+    ``cfg.controller.name`` (``controllers.py``; its config overrides are applied here)."""
+    from . import controllers
+
     dtype = scene.start_state.dtype
-    step_fn = controller_step or (lambda p, c, o, sc: ctl.step(cfg, p, c, o, sc.s_star, sc.Z_star))
+    cfg = controllers.configure(cfg)
+    init_fn, policy_step = controllers.policy(cfg)
+    step_fn = controller_step or (lambda p, c, o, sc: policy_step(cfg, p, c, o, sc.s_star, sc.Z_star))
     x0 = scene.start_state
     keys = jax.random.split(key, steps + 1)
     obs0, proj0 = sense(cfg, scene, x0, jnp.zeros((), dtype), keys[0])
-    c0 = ctl.init_state(cfg, params, obs0, dtype)
+    c0 = init_fn(cfg, params, obs0, dtype)
     zero_i = jnp.zeros((), jnp.int32)
     ev0 = Events(
         done=~scene.valid, success=jnp.asarray(False), collision=jnp.asarray(False), stall=jnp.asarray(False),
