@@ -127,7 +127,9 @@ def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation
     n = 5 * Hh
 
     U0 = jnp.where(bstate.plan_ok, jnp.concatenate([bstate.plan[1:], bstate.plan[-1:]], axis=0), jnp.zeros((Hh, 4), dtype))
-    U0 = jax.vmap(lambda u: jnp.clip(u, limits.u_min, limits.u_max))(U0)
+    # make the first iterate satisfy the rate and box rows (saturate in sequence from u_last), so
+    # the trust region around it never conflicts with them: only the clearance rows can fail
+    U0 = jax.lax.scan(lambda up, u: (kin.saturate_input(u, up, limits, dt),) * 2, bstate.u_last, U0)[1]
 
     def sqp_iter(carry, _):
         U, _status, _it, _viol = carry

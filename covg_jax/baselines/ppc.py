@@ -18,6 +18,13 @@ maps the funnel onto the real line; the control law drives eps to zero:
 
 evaluated in normalised image units (e / f), where it is scale-free, with a damped pseudo-inverse.
 
+Decision (discretisation): ref. [21]'s law has a linearised gain k J0^2 at e = 0, with
+J0 = (1/rho)(1/M_lo + 1/M_up), which grows as 1/rho^2 while the funnel closes (x400 for
+rho_inf = 0.05): sampled at 20-50 Hz it diverges (tests/test_baselines.py first showed this). We
+use the time-varying gain k / J0^2 instead, i.e. s_dot = -(k / J0^2) J eps: positive and bounded,
+so the funnel argument of [21] (J eps -> infinity at the funnel's edge) still holds, and the
+linearised gain at e = 0 is k at every rho.
+
 with A_hat = L(s, Z_hat) J_C the robot's feature Jacobian at a *constant* depth guess Z_hat (the
 method needs no depth estimate: its robustness covers the depth error). Decision: xi is clipped to
 (-clip M_lo, clip M_up) before the log so the input stays finite when a feature leaves its funnel
@@ -57,9 +64,13 @@ def transformed_error(e: Array, rho: Array, M_lo: Array, M_up: Array, clip: floa
     return eps, deps
 
 
-def ppc_rate(eps: Array, deps: Array, gain: float) -> Array:
-    """Desired feature rate s_dot_d = -k diag(d eps/d e) eps (in the units of 1/deps, per s)."""
-    return -gain * deps * eps
+def ppc_rate(eps: Array, deps: Array, deps0: Array, gain: float) -> Array:
+    """Desired feature rate s_dot_d = -(k / J0^2) diag(d eps/d e) eps (units of 1/deps, per s).
+
+    ``deps0`` = J0 = d eps / d e at e = 0 = (1/rho)(1/M_lo + 1/M_up). The positive, bounded factor
+    1/J0^2 makes the law's linearised gain at e = 0 exactly ``k`` whatever rho(t) (see the module
+    docstring), while J eps still grows without bound at the funnel's edge."""
+    return -gain * deps * eps / deps0**2
 
 
 def init(cfg: Config, params, obs=None, dtype=jnp.float32) -> common.BaselineState:
@@ -88,7 +99,8 @@ def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation
     # the law in normalised image units (pixels / f): eps is scale-free, d eps / d e_n = f d eps / d e
     scale = jnp.tile(jnp.stack([K.fx, K.fy]), 4)
     wts = jnp.repeat(san.visible.astype(dtype), 2)
-    s_dot_n = ppc_rate(eps, deps * scale, c.gain)
+    _, deps0 = transformed_error(jnp.zeros_like(e), rho, M_lo, M_up, c.clip)
+    s_dot_n = ppc_rate(eps, deps * scale, deps0 * scale, c.gain)
     A_n = wts[:, None] * A / scale[:, None]
     u_cmd = damped_pinv_solve(A_n, wts * s_dot_n, c.damping)
     u_cmd = jnp.where(san.any_visible & jnp.all(jnp.isfinite(u_cmd)), u_cmd, jnp.zeros(4, dtype))
