@@ -1,0 +1,182 @@
+"""Training checkpoints with orbax-checkpoint: atomic, the last K kept, verified on restore.
+
+    ckpt = Checkpointer(directory, keep=3)
+    ckpt.save(step, state)                       # any pytree of arrays (params, optimizer state, PRNG key, ...)
+    step, state = ckpt.restore_latest(template)  # newest *good* checkpoint, shapes/dtypes of ``template``
+
+Layout: ``directory/<step>/`` is one orbax checkpoint with two items,
+
+* ``state``: the pytree's leaves as a flat dict ``{"l00000": array, ...}`` (orbax ``StandardSave``);
+* ``meta``: JSON with the step, the leaves' key paths, shapes and dtypes, and a SHA-256 content hash
+  of their bytes (``content_sha256``).
+
+Atomic writes: orbax writes each step into a temporary ``<step>.orbax-checkpoint-tmp-*`` folder and
+renames it into place once complete, so a crash mid-write leaves a *partial* temporary folder,
+never a half-written ``<step>/``. Older steps beyond ``keep`` are deleted after a save.
+
+Restore checks every candidate, newest first: it must load (a step folder with a missing item or
+an unreadable file is *partial*), its leaf names, shapes and dtypes must match ``template`` and its
+content hash must match the stored one (else *corrupted*). A bad checkpoint is reported (a
+``CheckpointWarning`` naming the step and why) and the next older one is tried; when none is good,
+or there is none, a :class:`CheckpointError` says so and lists what was found.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import warnings
+from pathlib import Path
+
+import jax
+import numpy as np
+
+FORMAT = "covg-train-checkpoint/1"
+
+
+class CheckpointError(RuntimeError):
+    """No usable checkpoint: missing, partial or corrupted (the message says which and where)."""
+
+
+class CheckpointWarning(UserWarning):
+    """A checkpoint was skipped (partial or corrupted); an older one is used."""
+
+
+def leaves_with_names(tree) -> tuple[list[str], list[np.ndarray]]:
+    """Key-path names and host numpy copies of a pytree's leaves (in ``tree_flatten`` order)."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    names = [jax.tree_util.keystr(p) for p, _ in flat]
+    arrays = [np.asarray(jax.device_get(v)) for _, v in flat]
+    return names, arrays
+
+
+def content_hash(names: list[str], arrays: list[np.ndarray]) -> str:
+    """SHA-256 over (name, dtype, shape, C-order bytes) of every leaf."""
+    h = hashlib.sha256()
+    for n, a in zip(names, arrays):
+        a = np.ascontiguousarray(a)
+        h.update(n.encode())
+        h.update(str(a.dtype).encode())
+        h.update(repr(tuple(a.shape)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _ocp():
+    import orbax.checkpoint as ocp
+
+    return ocp
+
+
+class Checkpointer:
+    """Save / restore training states under ``directory`` (see the module docstring)."""
+
+    def __init__(self, directory: str | Path, keep: int = 3):
+        if keep < 1:
+            raise ValueError(f"keep: must be >= 1 (got {keep!r})")
+        self.directory = Path(directory).absolute()
+        self.keep = int(keep)
+        self._mgr = None
+
+    # orbax manager, created lazily (it creates the directory)
+    def _manager(self):
+        if self._mgr is None:
+            ocp = _ocp()
+            opts = ocp.CheckpointManagerOptions(max_to_keep=self.keep, create=True, enable_async_checkpointing=False)
+            self._mgr = ocp.CheckpointManager(self.directory, item_names=("state", "meta"), options=opts)
+        return self._mgr
+
+    def close(self) -> None:
+        if self._mgr is not None:
+            self._mgr.close()
+            self._mgr = None
+
+    def save(self, step: int, state, extra: dict | None = None) -> Path:
+        """Write ``state`` as checkpoint ``step`` (blocking, atomic); prune to the last ``keep``."""
+        ocp = _ocp()
+        names, arrays = leaves_with_names(state)
+        meta = {
+            "format": FORMAT,
+            "step": int(step),
+            "names": names,
+            "shapes": [list(a.shape) for a in arrays],
+            "dtypes": [str(a.dtype) for a in arrays],
+            "content_sha256": content_hash(names, arrays),
+            "extra": extra or {},
+        }
+        items = {f"l{i:05d}": a for i, a in enumerate(arrays)}
+        mgr = self._manager()
+        mgr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(items), meta=ocp.args.JsonSave(meta)), force=True)
+        mgr.wait_until_finished()
+        return self.directory / str(int(step))
+
+    # ---------------------------------------------------------------------------------------
+    def scan(self) -> tuple[list[int], list[str]]:
+        """Finished step folders (newest first) and the names of partial (temporary) folders."""
+        if not self.directory.exists():
+            return [], []
+        steps, partial = [], []
+        for p in self.directory.iterdir():
+            if p.is_dir() and re.fullmatch(r"\d+", p.name):
+                steps.append(int(p.name))
+            elif ".orbax-checkpoint-tmp" in p.name:
+                partial.append(p.name)
+        return sorted(steps, reverse=True), sorted(partial)
+
+    def restore(self, step: int, template):
+        """Checkpoint ``step`` as a pytree shaped like ``template``; raises :class:`CheckpointError`
+        saying whether it is partial (does not load) or corrupted (names/shapes/dtypes/hash)."""
+        ocp = _ocp()
+        where = self.directory / str(step)
+        t_names, t_arrays = leaves_with_names(template)
+        if not (where / "meta").exists() or not (where / "state").exists():
+            missing = [n for n in ("state", "meta") if not (where / n).exists()]
+            raise CheckpointError(f"checkpoint step {step} in {self.directory} is partial: missing item(s) {missing}")
+        ocp_mgr = ocp.CheckpointManager(self.directory, item_names=("state", "meta"),
+                                        options=ocp.CheckpointManagerOptions(create=False, enable_async_checkpointing=False))
+        try:
+            abstract = {f"l{i:05d}": np.zeros(a.shape, a.dtype) for i, a in enumerate(t_arrays)}
+            restored = ocp_mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
+            meta = restored["meta"]
+            items = restored["state"]
+        except Exception as exc:  # noqa: BLE001 - orbax raises many kinds; all mean "cannot be read"
+            raise CheckpointError(f"checkpoint step {step} in {self.directory} is partial or unreadable: {type(exc).__name__}: {str(exc)[:300]}") from exc
+        finally:
+            ocp_mgr.close()
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            raise CheckpointError(f"checkpoint step {step} in {self.directory} is corrupted: meta format {None if not isinstance(meta, dict) else meta.get('format')!r}, expected {FORMAT!r}")
+        if meta.get("names") != t_names:
+            raise CheckpointError(f"checkpoint step {step} in {self.directory} does not match this run: its state has leaves {len(meta.get('names', []))}, expected {len(t_names)} (different training settings?)")
+        arrays = []
+        for i, (n, t) in enumerate(zip(t_names, t_arrays)):
+            a = np.asarray(items[f"l{i:05d}"])
+            if list(a.shape) != list(t.shape) or str(a.dtype) != str(t.dtype) or meta["shapes"][i] != list(t.shape):
+                raise CheckpointError(f"checkpoint step {step} in {self.directory} is corrupted: leaf {n} has shape {a.shape} {a.dtype}, expected {t.shape} {t.dtype}")
+            arrays.append(a)
+        h = content_hash(t_names, arrays)
+        if h != meta.get("content_sha256"):
+            raise CheckpointError(f"checkpoint step {step} in {self.directory} is corrupted: content hash {h[:12]}... != stored {str(meta.get('content_sha256'))[:12]}...")
+        treedef = jax.tree_util.tree_structure(template)
+        return jax.tree_util.tree_unflatten(treedef, arrays), meta
+
+    def restore_latest(self, template):
+        """``(step, state, meta)`` of the newest good checkpoint; bad ones are warned about and skipped.
+
+        Raises :class:`CheckpointError` if there is no checkpoint or none is good."""
+        steps, partial = self.scan()
+        for p in partial:
+            warnings.warn(CheckpointWarning(f"{self.directory / p}: partial (interrupted) checkpoint write, ignored"), stacklevel=2)
+        if not steps:
+            extra = f" (only partial writes: {partial})" if partial else ""
+            raise CheckpointError(f"no checkpoint found in {self.directory}{extra}")
+        problems = []
+        for s in steps:
+            try:
+                state, meta = self.restore(s, template)
+            except CheckpointError as exc:
+                problems.append(str(exc))
+                warnings.warn(CheckpointWarning(f"{exc}; trying an older checkpoint"), stacklevel=2)
+                continue
+            return s, state, meta
+        raise CheckpointError(f"no good checkpoint in {self.directory}: " + "; ".join(problems))
