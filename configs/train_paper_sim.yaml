@@ -1,0 +1,31 @@
+# Offline pretraining on random scenes of the paper-simulation generator (docs/training.md).
+# Stage 1 (critic TD, float32): 4096 slots per update, one closed-loop step each.
+# Stage 2 (RBF risk map through the QP, float64): 16 slots x 4-step windows per update.
+base: paper_sim
+overrides: {}
+train:
+  mode: both
+  seed: 0
+  train_seed: 1001           # training scenes
+  val_seed: 2002             # held-out validation scenes (disjoint seed)
+  collect_scenes: 256        # start buffer: 256 scenes x 240 steps, a carry every 8 steps
+  collect_steps: 240
+  collect_stride: 8
+  val_scenes: 32
+  val_batch: 64
+  val_window: 8
+  val_every: 5
+  critic_dtype: float32
+  critic_updates: 20
+  critic_batch: 4096
+  critic_window: 1
+  critic_inner_steps: 8
+  critic_lr: 0.05
+  target_tau: 0.2
+  rbf_dtype: float64
+  rbf_updates: 30
+  rbf_batch: 16
+  rbf_window: 4
+  rbf_lr: 0.05
+  checkpoint_every: 5
+  keep: 3

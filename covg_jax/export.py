@@ -1,0 +1,494 @@
+"""Deployable bundles of trained CoVG-MPC parameters, and the online controller that runs them.
+
+    write_bundle(path, cfg, params)                      # or: covg export TRAIN_DIR --out BUNDLE
+    manifest, cfg, params = load_bundle(path)            # verified (BundleError says what is wrong)
+    ctl = OnlineController.load(path)                    # stateful: reset(), step(...) -> u (4,)
+    params = default_params(cfg, dtype)                  # committed bundle in checkpoints/ or None
+
+A bundle is a folder (format version :data:`FORMAT_VERSION`):
+
+* ``params.npz``: the learnable parameters (eq. 44 RBF map, eq. 46 critic logs ``L = logm(P)``) as
+  plain float64 arrays (``numpy.savez``; read with ``allow_pickle=False``), named
+  ``rbf.centres, rbf.log_widths, rbf.weights, rbf.bias, critic.L_risk, critic.L_safe``;
+* ``manifest.json``: format version, library and jax versions, the full config, each array's shape
+  and dtype, a SHA-256 content hash of the arrays, the source checkpoint, and the serialized
+  function's file, dtype, hash and flat signature;
+* ``step_<dtype>.jaxexport`` (optional): the jitted controller step serialized with ``jax.export``,
+  with flat array inputs/outputs (no custom pytree registration needed to call it):
+  ``f(*param_leaves, *state_leaves, *obs_leaves, s_star, Z_star) -> (u, *state_leaves', kappa, td_delta, qp_status, flags)``.
+
+Loading checks, in order, and refuses with a :class:`BundleError` naming what is wrong: the
+manifest exists and parses; the format version; every array named by the manifest and by the
+config is present; shapes and dtypes match the manifest and the config; the content hash; and for
+the function, its file hash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import __version__, adp, controller as ctl, lidar as lidar_mod
+from .config import Config, config_from_dict, config_to_dict
+
+FORMAT_VERSION = 1
+PARAM_NAMES = ("rbf.centres", "rbf.log_widths", "rbf.weights", "rbf.bias", "critic.L_risk", "critic.L_safe")
+CHECKPOINTS_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
+
+
+class BundleError(ValueError):
+    """A bundle cannot be used: the message names the file, array or field and what is wrong."""
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters <-> named arrays
+# --------------------------------------------------------------------------------------------
+
+
+def param_arrays(params: ctl.ControllerParams) -> dict[str, np.ndarray]:
+    p = jax.device_get(params)
+    return {
+        "rbf.centres": np.asarray(p.rbf.centres, np.float64),
+        "rbf.log_widths": np.asarray(p.rbf.log_widths, np.float64),
+        "rbf.weights": np.asarray(p.rbf.weights, np.float64),
+        "rbf.bias": np.asarray(p.rbf.bias, np.float64),
+        "critic.L_risk": np.asarray(p.critic.L_risk, np.float64),
+        "critic.L_safe": np.asarray(p.critic.L_safe, np.float64),
+    }
+
+
+def params_from_arrays(arrays: dict[str, np.ndarray], dtype=jnp.float64) -> ctl.ControllerParams:
+    a = {k: jnp.asarray(v, dtype) for k, v in arrays.items()}
+    return ctl.ControllerParams(
+        rbf=adp.RBFParams(centres=a["rbf.centres"], log_widths=a["rbf.log_widths"], weights=a["rbf.weights"], bias=a["rbf.bias"]),
+        critic=adp.CriticParams(L_risk=a["critic.L_risk"], L_safe=a["critic.L_safe"]),
+    )
+
+
+def arrays_hash(arrays: dict[str, np.ndarray]) -> str:
+    """SHA-256 over (name, dtype, shape, C-order bytes) in :data:`PARAM_NAMES` order."""
+    h = hashlib.sha256()
+    for n in PARAM_NAMES:
+        a = np.ascontiguousarray(arrays[n])
+        h.update(n.encode())
+        h.update(str(a.dtype).encode())
+        h.update(repr(tuple(a.shape)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def expected_shapes(cfg: Config) -> dict[str, tuple[int, ...]]:
+    """Array shapes implied by the config (``controller.adp.num_centres``, 8 features)."""
+    return {k: tuple(v.shape) for k, v in param_arrays(ctl.init_params(cfg, jnp.float32)).items()}
+
+
+# --------------------------------------------------------------------------------------------
+# The flat step function (what jax.export serializes)
+# --------------------------------------------------------------------------------------------
+
+
+def _templates(cfg: Config, dtype):
+    params = ctl.init_params(cfg, dtype)
+    B = cfg.lidar.num_beams
+    obs = ctl.Observation(
+        s=jnp.zeros(8, dtype), visible=jnp.zeros(4, bool),
+        lidar=lidar_mod.LidarScan(angles=jnp.zeros(B, dtype), ranges=jnp.zeros(B, dtype), hit=jnp.zeros(B, bool), points=jnp.zeros((B, 2), dtype)),
+        state=jnp.zeros(5, dtype),
+    )
+    cstate = ctl.init_state(cfg, params, obs, dtype)
+    return params, cstate, obs
+
+
+def flat_step(cfg: Config, dtype):
+    """``(f, avals, treedefs)``: the controller step on flat leaves, for ``jax.export``."""
+    params, cstate, obs = _templates(cfg, dtype)
+    lp, tp = jax.tree_util.tree_flatten(params)
+    lc, tcs = jax.tree_util.tree_flatten(cstate)
+    lo, to = jax.tree_util.tree_flatten(obs)
+    n_p, n_c, n_o = len(lp), len(lc), len(lo)
+
+    def f(*flat):
+        p = jax.tree_util.tree_unflatten(tp, flat[:n_p])
+        c = jax.tree_util.tree_unflatten(tcs, flat[n_p:n_p + n_c])
+        o = jax.tree_util.tree_unflatten(to, flat[n_p + n_c:n_p + n_c + n_o])
+        s_star, Z_star = flat[-2], flat[-1]
+        u, c1, info = ctl.step(cfg, p, c, o, s_star, Z_star)
+        return (u, *jax.tree_util.tree_leaves(c1), info.kappa, info.td_delta, info.qp_status, info.flags)
+
+    avals = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in (*lp, *lc, *lo, jnp.zeros(8, dtype), jnp.zeros(4, dtype))]
+    return f, avals, (tp, tcs, to, n_p, n_c, n_o)
+
+
+def serialize_step(cfg: Config, dtype) -> tuple[bytes, dict]:
+    f, avals, _ = flat_step(cfg, dtype)
+    exp = jax.export.export(jax.jit(f))(*avals)
+    sig = {"inputs": [[list(a.shape), str(a.dtype)] for a in avals], "outputs": [[list(a.shape), str(a.dtype)] for a in exp.out_avals]}
+    return exp.serialize(), sig
+
+
+# --------------------------------------------------------------------------------------------
+# Writing and loading bundles
+# --------------------------------------------------------------------------------------------
+
+
+def _sha(b: bytes) -> str:
+    return hashlib.sha256(b).hexdigest()
+
+
+def write_bundle(path: str | Path, cfg: Config, params: ctl.ControllerParams, dtype: str = "float64",
+                 with_function: bool = True, source: dict | None = None) -> Path:
+    """Write a bundle folder atomically (a temporary sibling folder renamed into place)."""
+    if dtype not in ("float64", "float32"):
+        raise BundleError(f"dtype: must be 'float64' or 'float32' (got {dtype!r})")
+    if dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    path = Path(path)
+    arrays = param_arrays(params)
+    exp_shapes = expected_shapes(cfg)
+    for n in PARAM_NAMES:
+        if arrays[n].shape != exp_shapes[n]:
+            raise BundleError(f"parameter {n}: shape {arrays[n].shape} does not match the config's {exp_shapes[n]}")
+    man = {
+        "format_version": FORMAT_VERSION,
+        "library": "covg_jax",
+        "library_version": __version__,
+        "jax_version": jax.__version__,
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "config": config_to_dict(cfg),
+        "arrays": {n: {"shape": list(arrays[n].shape), "dtype": str(arrays[n].dtype)} for n in PARAM_NAMES},
+        "content_sha256": arrays_hash(arrays),
+        "dtype": dtype,
+        "source": source or {},
+        "function": None,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        np.savez(tmp / "params.npz", **arrays)
+        if with_function:
+            blob, sig = serialize_step(cfg, jnp.float64 if dtype == "float64" else jnp.float32)
+            fname = f"step_{dtype}.jaxexport"
+            (tmp / fname).write_bytes(blob)
+            man["function"] = {"file": fname, "dtype": dtype, "sha256": _sha(blob), "signature": sig,
+                               "calling": "f(*param_leaves, *state_leaves, *obs_leaves, s_star, Z_star) -> (u, *state_leaves, kappa, td_delta, qp_status, flags)"}
+        (tmp / "manifest.json").write_text(json.dumps(man, indent=1) + "\n")
+        if path.exists():
+            old = path.parent / f".{path.name}.old-{os.getpid()}"
+            path.rename(old)
+            tmp.rename(path)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def read_manifest(path: str | Path) -> dict:
+    path = Path(path)
+    mp = path / "manifest.json"
+    if not mp.exists():
+        raise BundleError(f"{path}: not a bundle (manifest.json missing)")
+    try:
+        man = json.loads(mp.read_text())
+    except json.JSONDecodeError as exc:
+        raise BundleError(f"{mp}: manifest is not valid JSON ({exc})") from exc
+    if not isinstance(man, dict):
+        raise BundleError(f"{mp}: manifest must be a JSON object")
+    v = man.get("format_version")
+    if v != FORMAT_VERSION:
+        raise BundleError(f"{path}: format_version {v!r} is not supported (this library reads format version {FORMAT_VERSION})")
+    for k in ("config", "arrays", "content_sha256"):
+        if k not in man:
+            raise BundleError(f"{mp}: manifest field {k!r} missing")
+    return man
+
+
+def load_bundle(path: str | Path, dtype=jnp.float64) -> tuple[dict, Config, ctl.ControllerParams]:
+    """``(manifest, cfg, params)`` from a verified bundle (see the module docstring for the checks)."""
+    path = Path(path)
+    man = read_manifest(path)
+    try:
+        cfg = config_from_dict(man["config"])
+    except Exception as exc:  # noqa: BLE001 - ConfigError names the field
+        raise BundleError(f"{path}: manifest config is not valid: {exc}") from exc
+    npz = path / "params.npz"
+    if not npz.exists():
+        raise BundleError(f"{path}: params.npz missing")
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            arrays = {k: np.asarray(z[k]) for k in z.files}
+    except Exception as exc:  # noqa: BLE001
+        raise BundleError(f"{npz}: cannot be read as a plain npz ({type(exc).__name__}: {exc})") from exc
+    exp_shapes = expected_shapes(cfg)
+    for n in PARAM_NAMES:
+        if n not in man["arrays"]:
+            raise BundleError(f"{path}: manifest lists no array {n!r}")
+        if n not in arrays:
+            raise BundleError(f"{path}: missing array {n!r} in params.npz")
+        a, m = arrays[n], man["arrays"][n]
+        if list(a.shape) != list(m["shape"]):
+            raise BundleError(f"{path}: array {n!r} has shape {a.shape}, the manifest says {tuple(m['shape'])}")
+        if tuple(a.shape) != exp_shapes[n]:
+            raise BundleError(f"{path}: array {n!r} has shape {a.shape}, the config implies {exp_shapes[n]}")
+        if str(a.dtype) != m["dtype"]:
+            raise BundleError(f"{path}: array {n!r} has dtype {a.dtype}, the manifest says {m['dtype']}")
+        if not np.all(np.isfinite(a)):
+            raise BundleError(f"{path}: array {n!r} has non-finite values")
+    extra = sorted(set(arrays) - set(PARAM_NAMES))
+    if extra:
+        raise BundleError(f"{path}: unexpected arrays {extra} in params.npz")
+    h = arrays_hash(arrays)
+    if h != man["content_sha256"]:
+        raise BundleError(f"{path}: content hash mismatch: arrays hash to {h[:16]}..., the manifest says {str(man['content_sha256'])[:16]}...")
+    return man, cfg, params_from_arrays(arrays, dtype)
+
+
+def load_function(path: str | Path, man: dict | None = None):
+    """The deserialized ``jax.export.Exported`` step of a bundle (hash-checked)."""
+    path = Path(path)
+    man = read_manifest(path) if man is None else man
+    fn = man.get("function")
+    if not fn:
+        raise BundleError(f"{path}: the bundle has no serialized function (exported with --no-function)")
+    fp = path / fn["file"]
+    if not fp.exists():
+        raise BundleError(f"{path}: serialized function file {fn['file']!r} missing")
+    blob = fp.read_bytes()
+    if _sha(blob) != fn["sha256"]:
+        raise BundleError(f"{path}: serialized function {fn['file']!r} hash mismatch")
+    if fn["dtype"] == "float64":
+        jax.config.update("jax_enable_x64", True)
+    return jax.export.deserialize(bytearray(blob))
+
+
+def export_checkpoint(checkpoint: str | Path, out: str | Path, dtype: str = "float64", with_function: bool = True) -> Path:
+    """Bundle the trained parameters of a training output folder (``covg export``)."""
+    from . import train
+
+    cfg, tc, params, info = train.final_params(checkpoint)
+    return write_bundle(out, cfg, params, dtype=dtype, with_function=with_function,
+                        source={"checkpoint": str(Path(checkpoint).resolve()), **info, "train": __import__("dataclasses").asdict(tc)})
+
+
+# --------------------------------------------------------------------------------------------
+# Default parameters for sweeps
+# --------------------------------------------------------------------------------------------
+
+# config sections that the learned parameters depend on (sim.steps, seeds, scene, batching and the
+# controller's name do not change what the parameters mean)
+def _param_relevant(d: dict) -> dict:
+    c = dict(d["controller"])
+    c.pop("name", None)
+    return {"camera": d["camera"], "robot": d["robot"], "lidar": d["lidar"], "controller": c, "dt": d["sim"]["dt"]}
+
+
+def compatible(cfg: Config, bundle_cfg: Config) -> bool:
+    """True when a bundle trained with ``bundle_cfg`` applies to ``cfg`` unchanged."""
+    a = json.loads(json.dumps(_param_relevant(config_to_dict(cfg))))
+    b = json.loads(json.dumps(_param_relevant(config_to_dict(bundle_cfg))))
+    return a == b
+
+
+def default_params(cfg: Config, dtype=jnp.float32, directory: str | Path | None = None) -> ctl.ControllerParams | None:
+    """The committed trained parameters (``checkpoints/*/``) whose config matches ``cfg`` in the
+    camera, robot, lidar, controller (except its name) sections and ``sim.dt``; ``None`` if none
+    does. A committed bundle that fails its checks is warned about and skipped."""
+    d = Path(directory) if directory is not None else CHECKPOINTS_DIR
+    if not d.is_dir():
+        return None
+    for b in sorted(p for p in d.iterdir() if (p / "manifest.json").exists()):
+        try:
+            man = read_manifest(b)
+            if not compatible(cfg, config_from_dict(man["config"])):
+                continue
+            _, _, params = load_bundle(b, dtype)
+        except Exception as exc:  # noqa: BLE001 - a broken bundle must not break a sweep
+            warnings.warn(f"skipping bundle {b}: {exc}", stacklevel=2)
+            continue
+        return params
+    return None
+
+
+# --------------------------------------------------------------------------------------------
+# The online controller
+# --------------------------------------------------------------------------------------------
+
+
+def scan_from_ranges(cfg: Config, ranges, dtype=np.float64) -> lidar_mod.LidarScan:
+    """A ``LidarScan`` from ranges on the configured beams (``lidar.fov_deg``, ``num_beams``, the
+    beam order of ``lidar.beam_angles``: a ROS LaserScan with the same angle_min / increment).
+    Ranges >= ``max_range``, NaN or inf are no-hit beams."""
+    L = cfg.lidar
+    r = np.asarray(ranges, dtype).reshape(-1)
+    if r.shape[0] != L.num_beams:
+        raise ValueError(f"lidar_ranges: {r.shape[0]} beams, the config has lidar.num_beams = {L.num_beams}")
+    ang = np.asarray(lidar_mod.beam_angles(L, jnp.float64), dtype)
+    hit = np.isfinite(r) & (r < L.max_range) & (r >= 0)
+    r = np.where(hit, r, L.max_range).astype(dtype)
+    pts = np.stack([L.offset_x + r * np.cos(ang), r * np.sin(ang)], axis=-1).astype(dtype)
+    return lidar_mod.LidarScan(angles=ang, ranges=r, hit=hit, points=pts)
+
+
+def ranges_from_points(cfg: Config, points) -> np.ndarray:
+    """Per-beam ranges from lidar points ``(P, 2)`` in the lidar frame (x forward): each point goes
+    to the nearest configured beam by angle; the nearest point of a beam counts; a beam with none
+    reads ``max_range`` (no hit); points outside the field of view are dropped."""
+    L = cfg.lidar
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    ang = np.asarray(lidar_mod.beam_angles(L, jnp.float64))
+    out = np.full(L.num_beams, L.max_range, np.float64)
+    if pts.shape[0] == 0:
+        return out
+    a = np.arctan2(pts[:, 1], pts[:, 0])
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    step = (ang[-1] - ang[0]) / max(L.num_beams - 1, 1) if L.num_beams > 1 else 1.0
+    idx = np.rint((a - ang[0]) / step).astype(int) if L.num_beams > 1 else np.zeros(len(a), int)
+    ok = (idx >= 0) & (idx < L.num_beams) & (r < L.max_range)
+    np.minimum.at(out, idx[ok], r[ok])
+    return out
+
+
+class OnlineController:
+    """Stateful CoVG-MPC for a robot loop: ``reset()``, then ``step(...) -> u`` once per sample.
+
+    The TD rule (eq. 47) keeps adapting the critic online inside every step (``critic`` shows the
+    current ``P_risk, P_safe``). Two interchangeable paths run the same computation:
+    ``use_function=False`` jits ``controller.step`` with the bundle's parameters;
+    ``use_function=True`` calls the bundle's serialized ``jax.export`` function instead (no
+    library code needed for the step itself; its dtype is the bundle's).
+    """
+
+    def __init__(self, cfg: Config, params: ctl.ControllerParams, manifest: dict | None = None, dtype=jnp.float64,
+                 exported=None, s_star=None, Z_star=None, max_gap_steps: float = 5.0):
+        self.cfg = cfg
+        self.manifest = manifest or {}
+        self.dtype = jnp.dtype(dtype)
+        self.np_dtype = np.dtype(self.dtype.name)
+        self.params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, self.dtype), params)
+        self.exported = exported
+        self.max_gap = max_gap_steps * cfg.sim.dt
+        if s_star is None or Z_star is None:
+            from .scene import scene_from_config
+
+            sc = scene_from_config(cfg, self.dtype)
+            s_star = sc.s_star if s_star is None else s_star
+            Z_star = sc.Z_star if Z_star is None else Z_star
+        self.s_star = jnp.asarray(s_star, self.dtype)
+        self.Z_star = jnp.asarray(Z_star, self.dtype)
+        cfg_ = cfg
+        self._init = jax.jit(lambda p, o: ctl.init_state(cfg_, p, o, self.dtype))
+        if exported is None:
+            self._step = jax.jit(lambda p, c, o, ss, zs: ctl.step(cfg_, p, c, o, ss, zs))
+        else:
+            _, _, (tp, tcs, to, n_p, n_c, n_o) = flat_step(cfg, self.dtype)
+            self._treedefs = (tcs, n_c)
+            call = jax.jit(exported.call)
+            self._flat_params = list(jax.tree_util.tree_leaves(self.params))
+
+            def step(p, c, o, ss, zs):
+                outs = call(*self._flat_params, *jax.tree_util.tree_leaves(c), *jax.tree_util.tree_leaves(o), ss, zs)
+                u = outs[0]
+                c1 = jax.tree_util.tree_unflatten(tcs, outs[1:1 + n_c])
+                return u, c1, dict(zip(("kappa", "td_delta", "qp_status", "flags"), outs[1 + n_c:]))
+
+            self._step = step
+        self.reset()
+
+    @classmethod
+    def load(cls, bundle: str | Path, use_function: bool = False, dtype=None, **kw) -> "OnlineController":
+        """Load a verified bundle. ``dtype`` defaults to the bundle's (``manifest["dtype"]``)."""
+        man = read_manifest(bundle)
+        dt = dtype or man.get("dtype", "float64")
+        dt = jnp.dtype(dt)
+        if dt == jnp.float64:
+            jax.config.update("jax_enable_x64", True)
+        man, cfg, params = load_bundle(bundle, dt)
+        exported = None
+        if use_function:
+            exported = load_function(bundle, man)
+            fdt = jnp.dtype(man["function"]["dtype"])
+            if fdt != dt:
+                raise BundleError(f"{bundle}: the serialized function is {fdt.name}; dtype={dt.name} was asked for")
+        return cls(cfg, params, man, dt, exported, **kw)
+
+    def reset(self, s_star=None, Z_star=None) -> None:
+        """Start a new episode (the next ``step`` initialises the controller state from its
+        observation, as the simulator does); optionally set new desired features ``s*`` (8,)."""
+        if s_star is not None:
+            self.s_star = jnp.asarray(s_star, self.dtype)
+        if Z_star is not None:
+            self.Z_star = jnp.asarray(Z_star, self.dtype)
+        self.state = None
+        self.last_time = None
+        self.last_info = None
+        self.steps = 0
+        self.gaps = 0
+
+    @property
+    def critic(self) -> tuple[np.ndarray, np.ndarray]:
+        """Current (online-adapted) ``(P_risk, P_safe)``."""
+        c = self.params.critic if self.state is None else self.state.critic
+        return np.asarray(adp.p_risk(c)), np.asarray(adp.p_safe(c))
+
+    def observation(self, pixels, gimbal, base_pose=(0.0, 0.0, 0.0), lidar_ranges=None, lidar_points=None, visible=None) -> ctl.Observation:
+        """Build an ``Observation``: ``pixels`` (8,) or (4, 2) [u, v] (NaN = not seen); ``gimbal``
+        [pan psi, tilt phi] (rad); ``base_pose`` [x, y, theta] odometry; the lidar as
+        ``lidar_ranges`` (B,) on the configured beams or ``lidar_points`` (P, 2) in the lidar frame."""
+        dt = self.np_dtype
+        s = np.asarray(pixels, dt).reshape(-1)
+        if s.shape[0] != 8:
+            raise ValueError(f"pixels: expected 8 values (4 points x [u, v]), got shape {np.shape(pixels)}")
+        g = np.asarray(gimbal, dt).reshape(-1)
+        if g.shape[0] != 2:
+            raise ValueError(f"gimbal: expected [pan, tilt], got shape {np.shape(gimbal)}")
+        bp = np.asarray(base_pose, dt).reshape(-1)
+        if bp.shape[0] != 3:
+            raise ValueError(f"base_pose: expected [x, y, theta], got shape {np.shape(base_pose)}")
+        if (lidar_ranges is None) == (lidar_points is None):
+            raise ValueError("lidar: give exactly one of lidar_ranges (per beam) or lidar_points (P, 2)")
+        ranges = lidar_ranges if lidar_ranges is not None else ranges_from_points(self.cfg, lidar_points)
+        scan = scan_from_ranges(self.cfg, ranges, dt)
+        vis = np.all(np.isfinite(s.reshape(4, 2)), axis=1) if visible is None else np.asarray(visible, bool).reshape(4)
+        return ctl.Observation(s=jnp.asarray(s), visible=jnp.asarray(vis), lidar=jax.tree_util.tree_map(jnp.asarray, scan),
+                               state=jnp.asarray(np.concatenate([bp, g])))
+
+    def step(self, pixels, gimbal, timestamp: float, base_pose=(0.0, 0.0, 0.0), lidar_ranges=None, lidar_points=None,
+             visible=None) -> np.ndarray:
+        """One control step at ``timestamp`` (s): returns ``u = [v, omega, psi_dot, phi_dot]``.
+
+        Timestamps must increase. A gap longer than ``max_gap_steps * sim.dt`` drops the previous
+        transition (no TD or depth update across it; counted in ``gaps``)."""
+        obs = self.observation(pixels, gimbal, base_pose, lidar_ranges, lidar_points, visible)
+        return self.step_observation(obs, timestamp)
+
+    def step_observation(self, obs: ctl.Observation, timestamp: float) -> np.ndarray:
+        t = float(timestamp)
+        if not np.isfinite(t):
+            raise ValueError(f"timestamp: must be finite (got {timestamp!r})")
+        if self.last_time is not None and t <= self.last_time:
+            raise ValueError(f"timestamp: must increase (got {t}, previous {self.last_time})")
+        if self.state is None:
+            self.state = self._init(self.params, obs)
+        elif t - self.last_time > self.max_gap:
+            self.gaps += 1
+            self.state = self.state.replace(has_prev=jnp.asarray(False))
+        u, self.state, info = self._step(self.params, self.state, obs, self.s_star, self.Z_star)
+        self.last_info = info
+        self.last_time = t
+        self.steps += 1
+        return np.asarray(u)

@@ -1,0 +1,78 @@
+"""``covg train`` and ``covg export`` subcommands (wired into ``covg_jax.cli`` by ``register``).
+
+    covg train CONFIG [--out DIR] [--resume] [--no-progress]
+    covg export CHECKPOINT --out BUNDLE [--dtype float64|float32] [--no-function]
+
+CONFIG is a training YAML (``configs/train_*.yaml``: ``base``, ``overrides``, ``train``).
+CHECKPOINT is a training output folder (its newest good checkpoint of the last stage is used).
+Exit status: 0 on success, 2 on a config or checkpoint error (the message names the field or the
+checkpoint and what is wrong with it).
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import sys
+import time
+
+
+def _peak_rss_mib() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    return r / 1024.0
+
+
+def _cmd_train(args) -> int:
+    from .checkpoint import CheckpointError
+    from .config import ConfigError
+
+    try:
+        from . import train
+
+        cfg, tc, raw = train.load_train_config(args.config)
+        out = args.out or f"out/train_{__import__('pathlib').Path(args.config).stem}"
+        t0 = time.perf_counter()
+        summary = train.train(cfg, tc, out, resume=args.resume, raw=raw, progress=not args.no_progress)
+    except (ConfigError, CheckpointError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    summary.pop("params", None)
+    summary["wall_s"] = time.perf_counter() - t0
+    summary["peak_rss_mib"] = _peak_rss_mib()
+    print(json.dumps(summary, indent=2, default=float))
+    print(f"wrote {out}/ (checkpoints per stage, curves_*.csv / .png); export with: covg export {out} --out BUNDLE")
+    return 0
+
+
+def _cmd_export(args) -> int:
+    from .checkpoint import CheckpointError
+    from .config import ConfigError
+
+    try:
+        from . import export
+
+        path = export.export_checkpoint(args.checkpoint, args.out, dtype=args.dtype, with_function=not args.no_function)
+    except (ConfigError, CheckpointError, export.BundleError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    man = json.loads((path / "manifest.json").read_text())
+    print(json.dumps({k: man[k] for k in ("format_version", "library_version", "content_sha256", "dtype", "source")}, indent=2))
+    print(f"wrote bundle {path}")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add the ``train`` and ``export`` subcommands to an ``argparse`` subparsers object."""
+    t = subparsers.add_parser("train", help="offline pretraining of the critic and the RBF risk map (docs/training.md)")
+    t.add_argument("config", help="training YAML, e.g. configs/train_paper_sim.yaml")
+    t.add_argument("--out", default=None, help="output folder (default out/train_<config name>)")
+    t.add_argument("--resume", action="store_true", help="continue from the newest good checkpoint in --out")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(func=_cmd_train)
+
+    e = subparsers.add_parser("export", help="write a deployable bundle from a training output folder (docs/export.md)")
+    e.add_argument("checkpoint", help="training output folder (covg train --out DIR)")
+    e.add_argument("--out", required=True, help="bundle folder to write")
+    e.add_argument("--dtype", default="float64", choices=("float64", "float32"), help="dtype of the serialized step function")
+    e.add_argument("--no-function", action="store_true", help="parameters and manifest only, no serialized jax.export function")
+    e.set_defaults(func=_cmd_export)

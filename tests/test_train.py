@@ -1,0 +1,136 @@
+"""Offline pretraining (covg_jax/train.py, covg_jax/train_cli.py): settings validation, resume gives
+the same parameters as an uninterrupted run, the critic stays SPD, gradients through the QP."""
+
+import argparse
+import dataclasses
+import functools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from covg_jax import adp, controller as ctl, spd, train, train_cli
+from covg_jax.checkpoint import CheckpointError
+from covg_jax.config import ConfigError
+
+TINY = Path(__file__).resolve().parent.parent / "configs" / "train_tiny.yaml"
+
+
+@functools.lru_cache(maxsize=1)
+def tiny():
+    cfg, tc, raw = train.load_train_config(TINY)
+    return cfg, dataclasses.replace(tc, mode="critic"), raw
+
+
+def _leaves_equal(a, b):
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "t.yaml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("text, field", [
+    ("base: paper_sim\ntrain: {critic_batch: 0}\n", "train.critic_batch"),
+    ("base: paper_sim\ntrain: {val_seed: 3, train_seed: 3}\n", "train.val_seed"),
+    ("base: paper_sim\ntrain: {mode: everything}\n", "train.mode"),
+    ("base: paper_sim\ntrain: {learning_rate: 0.1}\n", "train.learning_rate"),
+    ("base: paper_sim\ntrain: {critic_lr: fast}\n", "train.critic_lr"),
+    ("base: paper_sim\ntrain: {target_tau: 0}\n", "train.target_tau"),
+    ("base: paper_sim\nepochs: 3\n", "epochs"),
+    ("base: paper_sim\noverrides: {controller.horizon: 0}\n", "controller.horizon"),
+])
+def test_bad_training_config_names_the_field(tmp_path, text, field):
+    with pytest.raises(ConfigError) as ei:
+        train.load_train_config(_write(tmp_path, text))
+    assert ei.value.path == field
+
+
+def test_cli_reports_config_error_with_exit_2(tmp_path, capsys):
+    p = argparse.ArgumentParser()
+    sub = p.add_subparsers(dest="cmd", required=True)
+    train_cli.register(sub)
+    args = p.parse_args(["train", str(_write(tmp_path, "base: paper_sim\ntrain: {keep: 0}\n")), "--out", str(tmp_path / "o")])
+    assert args.func(args) == 2
+    assert "train.keep" in capsys.readouterr().err
+    args = p.parse_args(["export", str(tmp_path / "nowhere"), "--out", str(tmp_path / "b")])
+    assert args.func(args) == 2
+    assert "not a training output folder" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """The tiny critic run uninterrupted, and interrupted after 3 updates then resumed."""
+    cfg, tc, raw = tiny()
+    d = tmp_path_factory.mktemp("train")
+    full = train.train(cfg, tc, d / "full", raw=raw, progress=False)
+    part = train.train(cfg, tc, d / "part", raw=raw, progress=False, stop_after=3)
+    resumed = train.train(cfg, tc, d / "part", resume=True, raw=raw, progress=False)
+    return d, full, part, resumed
+
+
+def test_resume_equals_uninterrupted(runs):
+    d, full, part, resumed = runs
+    cfg, tc, _ = tiny()
+    assert part.get("interrupted") and part["stages"]["critic"]["updates"] == 3
+    # checkpoints every 2 updates: the resume restarts from update 2 and redoes 3 and 4
+    assert resumed["stages"]["critic"]["updates"] == tc.critic_updates == 4
+    assert resumed["stages"]["critic"]["updates_run"] == 2
+    assert _leaves_equal(full["params"], resumed["params"])
+    # and the parameters did move
+    assert not _leaves_equal(full["params"].critic, ctl.init_params(cfg, jnp.float32).critic)
+    # same learning curve rows
+    a = (d / "full" / "curves_critic.csv").read_text().splitlines()
+    b = (d / "part" / "curves_critic.csv").read_text().splitlines()
+    assert len(a) == len(b) == 5
+    col = a[0].split(",").index("wall_s")
+    drop = lambda r: [v for i, v in enumerate(r.split(",")) if i != col]  # noqa: E731
+    assert [drop(r) for r in a[1:]] == [drop(r) for r in b[1:]]
+    assert (d / "full" / "curves_critic.png").exists()
+
+
+def test_critic_stays_spd_after_training(runs):
+    _, full, _, _ = runs
+    cfg, _, _ = tiny()
+    s = ctl.td_settings(cfg)
+    bound = float(adp.log_eig_condition_bound(s))
+    for L in (full["params"].critic.L_risk, full["params"].critic.L_safe):
+        L = np.asarray(L, np.float64)
+        np.testing.assert_allclose(L, L.T, atol=1e-6)
+        P = np.asarray(spd.expm_sym(jnp.asarray(L)))
+        w = np.linalg.eigvalsh(P)
+        assert w.min() > 0 and w.max() / w.min() <= bound * (1 + 1e-4)
+
+
+def test_resume_refuses_other_config_and_fresh_run_refuses_existing(runs):
+    d, _, _, _ = runs
+    cfg, tc, raw = tiny()
+    with pytest.raises(CheckpointError, match="differs"):
+        train.train(cfg, dataclasses.replace(tc, critic_lr=0.5), d / "full", resume=True, raw=raw, progress=False)
+    with pytest.raises(CheckpointError, match="already holds checkpoints"):
+        train.train(cfg, tc, d / "full", raw=raw, progress=False)
+    with pytest.raises(CheckpointError, match="is missing"):
+        train.train(cfg, tc, d / "nothing_here", resume=True, raw=raw, progress=False)
+
+
+def test_final_params_from_checkpoint(runs):
+    d, full, _, _ = runs
+    cfg, tc, params, info = train.final_params(d / "full")
+    assert info == {"stage": "critic", "step": 4}
+    assert _leaves_equal(params, full["params"])
+
+
+@pytest.mark.slow
+def test_both_stages_resume_equals_uninterrupted_and_rbf_moves(tmp_path):
+    """Stage 2 (gradients through the QP in float64) resumed mid-way equals an uninterrupted run."""
+    cfg, tc, raw = train.load_train_config(TINY)
+    full = train.train(cfg, tc, tmp_path / "full", raw=raw, progress=False)
+    train.train(cfg, tc, tmp_path / "part", raw=raw, progress=False, stop_after=tc.critic_updates + 1)
+    res = train.train(cfg, tc, tmp_path / "part", resume=True, raw=raw, progress=False)
+    assert _leaves_equal(full["params"], res["params"])
+    assert full["params"].rbf.weights.dtype == jnp.float64
+    assert all(np.isfinite(np.asarray(a)).all() for a in jax.tree_util.tree_leaves(full["params"]))
