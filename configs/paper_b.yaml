@@ -47,10 +47,16 @@ experiment:
     - {name: fig4_constant_z_0.017, xi: 0.017, z_model: constant}
     - {name: fig5_known_z_0.0162, xi: 0.0162, z_model: known}
     - {name: fig6_known_z_0.0169, xi: 0.0169, z_model: known}
-  mc_ratios: [0.5, 0.9, 1.0, 1.1, 1.5, 2.0, 3.0]  # ours: xi / xi_bound
+  mc_ratios: [0.5, 1.0, 1.5, 2.0]  # ours: xi / xi_bound
   mc_z_model: constant     # ours
   mc_runs: 1000            # ours (issue: >= 1000 per level)
   mc_batch: 50             # ours: lax.map batch size over runs
+  mc_start: desired        # ours: desired (test that E is kept) | initial (the printed features)
+  mc_steps: 50             # ours: 2 s per Monte-Carlo run
+  mc_window: 25            # ours: "ends and stays" = inside every circle over the last 1 s
+  mc_dtype: float32        # ours: throughput (2 shared CPU cores)
+  mc_scp_iters: 1          # ours: real-time-iteration SCP, warm-started from the shifted plan
+  mc_qp_max_iter: 15       # ours
   ibvs_gain: 1.0           # ours: classical IBVS gain
   ibvs_steps: 250          # ours
   seed: 0                  # ours

@@ -113,6 +113,12 @@ class ExperimentConfig:
     mc_z_model: str = _f(choices=("constant", "known"))
     mc_runs: int = _f(ge=1)
     mc_batch: int = _f(ge=1)
+    mc_start: str = _f(choices=("desired", "initial"))
+    mc_steps: int = _f(ge=2)
+    mc_window: int = _f(ge=1)
+    mc_dtype: str = _f(choices=("float32", "float64"))
+    mc_scp_iters: int = _f(ge=1)
+    mc_qp_max_iter: int = _f(ge=1)
     ibvs_gain: float = _f(gt=0.0)
     ibvs_steps: int = _f(ge=2)
     seed: int = _f(ge=0)
@@ -120,6 +126,8 @@ class ExperimentConfig:
     def _check(self, path):
         if self.stay_window >= self.steps:
             raise ConfigError(f"{path}.stay_window", self.stay_window, f"must be < steps ({self.steps})")
+        if self.mc_window >= self.mc_steps:
+            raise ConfigError(f"{path}.mc_window", self.mc_window, f"must be < mc_steps ({self.mc_steps})")
         if len(self.levels) == 0:
             raise ConfigError(f"{path}.levels", self.levels, "needs at least one level")
         if len(self.mc_ratios) == 0:
