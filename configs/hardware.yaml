@@ -37,27 +37,29 @@ lidar:
   corridor_half_width: 0.6
 
 scene:
-  # ours: a 0.2 m ArUco-like square marker held 1.0 m high, facing -x (its normal points to -x)
+  # ours: a 0.2 m ArUco-like square marker held 1.0 m high, facing -x (its normal points to -x),
+  # carried by a person along a cluttered passage; the robot starts at the viewing pose, so the
+  # task is to keep the marker at s* while following it around the clutter (paper A Figs. 4-6).
   target_points:
-    - [6.0, 6.0, 6.0, 6.0]
+    - [1.8, 1.8, 1.8, 1.8]
     - [0.1, -0.1, -0.1, 0.1]
     - [1.1, 1.1, 0.9, 0.9]
-  desired_state: [4.5, 0.0, 0.0, 0.0, 0.0]   # ours: s* seen from 1.5 m in front of the marker
+  desired_state: [0.0, 0.0, 0.0, 0.0, 0.0]   # ours: s* seen from 1.8 m behind the marker
   start_state: [0.0, 0.0, 0.0, 0.0, 0.0]
   point_gimbal_at_target: true
   max_obstacles: 8
   max_vertices: 8
-  # ours: a cluttered passage between two walls, 4 m apart
+  # ours: a passage between two walls 4 m apart, with posts and a crate near the marker's path
   obstacles:
-    - {kind: box, center: [3.5, 2.0], size: [8.0, 0.2], yaw: 0.0}
-    - {kind: box, center: [3.5, -2.0], size: [8.0, 0.2], yaw: 0.0}
-    - {kind: circle, center: [2.0, 0.5], radius: 0.2}
-    - {kind: box, center: [3.3, -0.9], size: [0.4, 0.4], yaw: 0.4}
-    - {kind: circle, center: [4.6, 1.1], radius: 0.2}
-  motion:                   # ours: the marker is carried along the passage and back
+    - {kind: box, center: [4.0, 2.0], size: [10.0, 0.2], yaw: 0.0}
+    - {kind: box, center: [4.0, -2.0], size: [10.0, 0.2], yaw: 0.0}
+    - {kind: circle, center: [2.6, 0.25], radius: 0.15}
+    - {kind: box, center: [4.0, -0.85], size: [0.4, 0.4], yaw: 0.4}
+    - {kind: circle, center: [5.4, 0.3], radius: 0.15}
+  motion:                   # ours: the marker is carried 4.5 m along the passage, weaving, in 20 s
     velocity: [0.0, 0.0, 0.0]
-    waypoint_times: [0.0, 6.0, 12.0, 18.0]
-    waypoint_offsets: [[0.0, 0.0, 0.0], [1.0, 0.4, 0.0], [2.0, -0.3, 0.1], [2.0, 0.0, 0.0]]
+    waypoint_times: [0.0, 5.0, 10.0, 15.0, 20.0]
+    waypoint_offsets: [[0.0, 0.0, 0.0], [1.2, 0.4, 0.0], [2.4, -0.3, 0.0], [3.6, 0.3, 0.05], [4.5, 0.0, 0.0]]
   random:
     num_obstacles_min: 2
     num_obstacles_max: 5
@@ -84,7 +86,7 @@ controller:
   q_theta: 1.0                                  # paper: Q_theta = 1.0
   r: [0.1, 0.15, 0.05, 0.05]                    # paper: R = diag(0.1, 0.15, 0.05, 0.05)
   s: [0.05, 0.05, 0.05, 0.05]                   # paper: S = 0.05 I
-  gain_k: 1.0
+  gain_k: 5.0               # ours: K = 5/s; with 1/s the moving marker lags by ~15 px (ramp error of a P law)
   alpha: 2.0
   mu: 0.0
   lambda_g: 0.001

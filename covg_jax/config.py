@@ -306,6 +306,13 @@ class QPConfig:
     tol: float = _f(1e-11, gt=0.0)  # float64; float32 uses max(tol, 1e3 eps) (controller.qp_settings)
     fov_slack_weight: float = _f(10.0, gt=0.0)  # quadratic weight of the soft-row slacks (mpc.py)
     fov_slack_linear: float = _f(500.0, ge=0.0)  # linear (exact-penalty) weight of the slacks
+    # float32 runs (sweeps) stop the interior point here instead: closed-loop float32 solves reach
+    # their tolerance (1e3 eps) in 8-12 iterations (measured on paper-scene rollouts), and the cost
+    # of a solve is proportional to the iteration count of the fixed-count loop
+    max_iter_float32: int = _f(15, ge=1)
+    # ipm iteration loop: "fori" runs a fixed count (no divergence under vmap); "while" stops when
+    # every problem of a batch is solved (measured no faster here under lax.map, docs/qp_solvers.md)
+    loop: str = _f("fori", choices=("fori", "while"))
 
 
 @dataclass(frozen=True)

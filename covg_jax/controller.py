@@ -134,13 +134,17 @@ def init_state(cfg: Config, params: ControllerParams, obs: Observation | None = 
 
 
 def qp_settings(cfg: Config, dtype=jnp.float64) -> qp.QPSettings:
-    """QP settings from the config; the tolerance is floored at 1e3 eps of ``dtype`` and the
+    """QP settings from the config (``qp.max_iter_float32`` iterations in float32); the tolerance is
+    floored at 1e3 eps of ``dtype`` and the
     violation tolerance (rows are in scaled units: pixels / pixel_scale, m, m/s, rad) at 1e-6 in
     float64 and 1e-3 in float32."""
     q = cfg.controller.qp
     eps = float(jnp.finfo(dtype).eps)
     tol = max(q.tol, 1e3 * eps)
-    return qp.QPSettings(backend=q.backend, max_iter=q.max_iter, tol=tol, violation_tol=1e-6 if eps < 1e-10 else 1e-3)
+    f32 = eps > 1e-10
+    return qp.QPSettings(
+        backend=q.backend, max_iter=q.max_iter_float32 if f32 else q.max_iter, tol=tol, violation_tol=1e-6 if eps < 1e-10 else 1e-3, loop=q.loop
+    )
 
 
 def td_settings(cfg: Config) -> adp.TDSettings:
