@@ -26,6 +26,7 @@ train:
   rbf_updates: 30
   rbf_batch: 16
   rbf_window: 4
-  rbf_lr: 0.05
+  rbf_lr: 0.02               # weights and bias
+  rbf_shape_lr: 0.0005       # centres and log-widths: with 0.05 the map saturated (kappa = 1 everywhere) in 6 updates
   checkpoint_every: 5
   keep: 3

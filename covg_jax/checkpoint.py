@@ -124,44 +124,68 @@ class Checkpointer:
                 partial.append(p.name)
         return sorted(steps, reverse=True), sorted(partial)
 
-    def restore(self, step: int, template):
-        """Checkpoint ``step`` as a pytree shaped like ``template``; raises :class:`CheckpointError`
-        saying whether it is partial (does not load) or corrupted (names/shapes/dtypes/hash)."""
+    def _read_meta(self, step: int) -> dict:
+        where = self.directory / str(step)
+        files = [f for f in (where / "meta").rglob("*") if f.is_file() and f.name != "commit_success.txt"]
+        try:
+            meta = json.loads(files[0].read_text())
+        except Exception as exc:  # noqa: BLE001 - any failure means the meta is unusable
+            raise CheckpointError(f"checkpoint step {step} in {self.directory} is corrupted: meta unreadable ({type(exc).__name__}: {exc})") from exc
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            raise CheckpointError(f"checkpoint step {step} in {self.directory} is corrupted: meta format {meta.get('format') if isinstance(meta, dict) else None!r}, expected {FORMAT!r}")
+        return meta
+
+    def restore_arrays(self, step: int) -> tuple[list[str], list[np.ndarray], dict]:
+        """``(names, arrays, meta)`` of checkpoint ``step``, shapes from its meta, hash-verified."""
         ocp = _ocp()
         where = self.directory / str(step)
-        t_names, t_arrays = leaves_with_names(template)
-        if not (where / "meta").exists() or not (where / "state").exists():
-            missing = [n for n in ("state", "meta") if not (where / n).exists()]
+        missing = [n for n in ("state", "meta") if not (where / n).exists()]
+        if missing:
             raise CheckpointError(f"checkpoint step {step} in {self.directory} is partial: missing item(s) {missing}")
-        ocp_mgr = ocp.CheckpointManager(self.directory, item_names=("state", "meta"),
-                                        options=ocp.CheckpointManagerOptions(create=False, enable_async_checkpointing=False))
+        meta = self._read_meta(step)
         try:
-            abstract = {f"l{i:05d}": np.zeros(a.shape, a.dtype) for i, a in enumerate(t_arrays)}
-            restored = ocp_mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
-            meta = restored["meta"]
+            abstract = {f"l{i:05d}": np.zeros(sh, np.dtype(dt)) for i, (sh, dt) in enumerate(zip(meta["shapes"], meta["dtypes"]))}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"checkpoint step {step} in {self.directory} is corrupted: meta shapes/dtypes unusable ({exc})") from exc
+        mgr = ocp.CheckpointManager(self.directory, item_names=("state", "meta"),
+                                    options=ocp.CheckpointManagerOptions(create=False, enable_async_checkpointing=False))
+        try:
+            restored = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
             items = restored["state"]
         except Exception as exc:  # noqa: BLE001 - orbax raises many kinds; all mean "cannot be read"
             raise CheckpointError(f"checkpoint step {step} in {self.directory} is partial or unreadable: {type(exc).__name__}: {str(exc)[:300]}") from exc
         finally:
-            ocp_mgr.close()
-        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise CheckpointError(f"checkpoint step {step} in {self.directory} is corrupted: meta format {None if not isinstance(meta, dict) else meta.get('format')!r}, expected {FORMAT!r}")
-        if meta.get("names") != t_names:
-            raise CheckpointError(f"checkpoint step {step} in {self.directory} does not match this run: its state has leaves {len(meta.get('names', []))}, expected {len(t_names)} (different training settings?)")
+            mgr.close()
+        names = list(meta["names"])
         arrays = []
-        for i, (n, t) in enumerate(zip(t_names, t_arrays)):
+        for i, n in enumerate(names):
             a = np.asarray(items[f"l{i:05d}"])
-            if list(a.shape) != list(t.shape) or str(a.dtype) != str(t.dtype) or meta["shapes"][i] != list(t.shape):
-                raise CheckpointError(f"checkpoint step {step} in {self.directory} is corrupted: leaf {n} has shape {a.shape} {a.dtype}, expected {t.shape} {t.dtype}")
+            if list(a.shape) != list(meta["shapes"][i]) or str(a.dtype) != meta["dtypes"][i]:
+                raise CheckpointError(f"checkpoint step {step} in {self.directory} is corrupted: leaf {n} reads as {a.shape} {a.dtype}, its meta says {tuple(meta['shapes'][i])} {meta['dtypes'][i]}")
             arrays.append(a)
-        h = content_hash(t_names, arrays)
+        h = content_hash(names, arrays)
         if h != meta.get("content_sha256"):
             raise CheckpointError(f"checkpoint step {step} in {self.directory} is corrupted: content hash {h[:12]}... != stored {str(meta.get('content_sha256'))[:12]}...")
+        return names, arrays, meta
+
+    def restore(self, step: int, template, exact_shapes: bool = True):
+        """Checkpoint ``step`` as a pytree shaped like ``template`` (with ``exact_shapes=False`` only
+        its structure and dtypes: leaf shapes come from the stored meta); raises :class:`CheckpointError`
+        saying whether it is partial (does not load), corrupted (hash, meta) or of another run."""
+        names, arrays, meta = self.restore_arrays(step)
+        t_names, t_arrays = leaves_with_names(template)
+        if names != t_names:
+            diff = sorted(set(names) ^ set(t_names))[:3]
+            raise CheckpointError(f"checkpoint step {step} in {self.directory} does not match this run: {len(names)} leaves, expected {len(t_names)}; e.g. {diff} (different training settings?)")
+        for n, a, t in zip(names, arrays, t_arrays):
+            if a.dtype != t.dtype or (exact_shapes and a.shape != t.shape):
+                raise CheckpointError(f"checkpoint step {step} in {self.directory} does not match this run: leaf {n} has shape {a.shape} {a.dtype}, expected {t.shape} {t.dtype}")
         treedef = jax.tree_util.tree_structure(template)
         return jax.tree_util.tree_unflatten(treedef, arrays), meta
 
-    def restore_latest(self, template):
+    def restore_latest(self, template=None, exact_shapes: bool = True):
         """``(step, state, meta)`` of the newest good checkpoint; bad ones are warned about and skipped.
+        With ``template=None`` the state is a ``{key path: array}`` dict.
 
         Raises :class:`CheckpointError` if there is no checkpoint or none is good."""
         steps, partial = self.scan()
@@ -173,7 +197,11 @@ class Checkpointer:
         problems = []
         for s in steps:
             try:
-                state, meta = self.restore(s, template)
+                if template is None:
+                    names, arrays, meta = self.restore_arrays(s)
+                    state = dict(zip(names, arrays))
+                else:
+                    state, meta = self.restore(s, template, exact_shapes)
             except CheckpointError as exc:
                 problems.append(str(exc))
                 warnings.warn(CheckpointWarning(f"{exc}; trying an older checkpoint"), stacklevel=2)

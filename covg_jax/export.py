@@ -144,13 +144,19 @@ def _sha(b: bytes) -> str:
     return hashlib.sha256(b).hexdigest()
 
 
-def write_bundle(path: str | Path, cfg: Config, params: ctl.ControllerParams, dtype: str = "float64",
+def write_bundle(path: str | Path, cfg: Config, params: ctl.ControllerParams, dtype: str | tuple = "float64",
                  with_function: bool = True, source: dict | None = None) -> Path:
-    """Write a bundle folder atomically (a temporary sibling folder renamed into place)."""
-    if dtype not in ("float64", "float32"):
-        raise BundleError(f"dtype: must be 'float64' or 'float32' (got {dtype!r})")
-    if dtype == "float64":
+    """Write a bundle folder atomically (a temporary sibling folder renamed into place).
+
+    ``dtype``: the bundle's default dtype, or a tuple of dtypes (the first is the default), one
+    serialized step function each."""
+    dtypes = (dtype,) if isinstance(dtype, str) else tuple(dtype)
+    for d in dtypes:
+        if d not in ("float64", "float32"):
+            raise BundleError(f"dtype: must be 'float64' or 'float32' (got {d!r})")
+    if "float64" in dtypes:
         jax.config.update("jax_enable_x64", True)
+    dtype = dtypes[0]
     path = Path(path)
     arrays = param_arrays(params)
     exp_shapes = expected_shapes(cfg)
@@ -168,7 +174,7 @@ def write_bundle(path: str | Path, cfg: Config, params: ctl.ControllerParams, dt
         "content_sha256": arrays_hash(arrays),
         "dtype": dtype,
         "source": source or {},
-        "function": None,
+        "functions": {},
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
@@ -177,12 +183,12 @@ def write_bundle(path: str | Path, cfg: Config, params: ctl.ControllerParams, dt
     tmp.mkdir()
     try:
         np.savez(tmp / "params.npz", **arrays)
-        if with_function:
-            blob, sig = serialize_step(cfg, jnp.float64 if dtype == "float64" else jnp.float32)
-            fname = f"step_{dtype}.jaxexport"
+        for d in dtypes if with_function else ():
+            blob, sig = serialize_step(cfg, jnp.float64 if d == "float64" else jnp.float32)
+            fname = f"step_{d}.jaxexport"
             (tmp / fname).write_bytes(blob)
-            man["function"] = {"file": fname, "dtype": dtype, "sha256": _sha(blob), "signature": sig,
-                               "calling": "f(*param_leaves, *state_leaves, *obs_leaves, s_star, Z_star) -> (u, *state_leaves, kappa, td_delta, qp_status, flags)"}
+            man["functions"][d] = {"file": fname, "dtype": d, "sha256": _sha(blob), "signature": sig,
+                                   "calling": "f(*param_leaves, *state_leaves, *obs_leaves, s_star, Z_star) -> (u, *state_leaves, kappa, td_delta, qp_status, flags)"}
         (tmp / "manifest.json").write_text(json.dumps(man, indent=1) + "\n")
         if path.exists():
             old = path.parent / f".{path.name}.old-{os.getpid()}"
@@ -257,13 +263,18 @@ def load_bundle(path: str | Path, dtype=jnp.float64) -> tuple[dict, Config, ctl.
     return man, cfg, params_from_arrays(arrays, dtype)
 
 
-def load_function(path: str | Path, man: dict | None = None):
-    """The deserialized ``jax.export.Exported`` step of a bundle (hash-checked)."""
+def load_function(path: str | Path, man: dict | None = None, dtype: str | None = None):
+    """The deserialized ``jax.export.Exported`` step of a bundle (hash-checked), for ``dtype``
+    (default: the bundle's)."""
     path = Path(path)
     man = read_manifest(path) if man is None else man
-    fn = man.get("function")
-    if not fn:
+    fns = man.get("functions") or {}
+    if not fns:
         raise BundleError(f"{path}: the bundle has no serialized function (exported with --no-function)")
+    dtype = dtype or man.get("dtype")
+    fn = fns.get(dtype)
+    if fn is None:
+        raise BundleError(f"{path}: no serialized function for dtype {dtype} (the bundle has {sorted(fns)})")
     fp = path / fn["file"]
     if not fp.exists():
         raise BundleError(f"{path}: serialized function file {fn['file']!r} missing")
@@ -336,21 +347,21 @@ def scan_from_ranges(cfg: Config, ranges, dtype=np.float64) -> lidar_mod.LidarSc
     r = np.asarray(ranges, dtype).reshape(-1)
     if r.shape[0] != L.num_beams:
         raise ValueError(f"lidar_ranges: {r.shape[0]} beams, the config has lidar.num_beams = {L.num_beams}")
-    ang = np.asarray(lidar_mod.beam_angles(L, jnp.float64), dtype)
+    ang = np.asarray(lidar_mod.beam_angles(L, jnp.dtype(dtype).type), dtype)  # the simulator's beams, same dtype
     hit = np.isfinite(r) & (r < L.max_range) & (r >= 0)
     r = np.where(hit, r, L.max_range).astype(dtype)
     pts = np.stack([L.offset_x + r * np.cos(ang), r * np.sin(ang)], axis=-1).astype(dtype)
     return lidar_mod.LidarScan(angles=ang, ranges=r, hit=hit, points=pts)
 
 
-def ranges_from_points(cfg: Config, points) -> np.ndarray:
+def ranges_from_points(cfg: Config, points, dtype=np.float64) -> np.ndarray:
     """Per-beam ranges from lidar points ``(P, 2)`` in the lidar frame (x forward): each point goes
     to the nearest configured beam by angle; the nearest point of a beam counts; a beam with none
     reads ``max_range`` (no hit); points outside the field of view are dropped."""
     L = cfg.lidar
     pts = np.asarray(points, np.float64).reshape(-1, 2)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
-    ang = np.asarray(lidar_mod.beam_angles(L, jnp.float64))
+    ang = np.asarray(lidar_mod.beam_angles(L, jnp.dtype(dtype).type), np.float64)
     out = np.full(L.num_beams, L.max_range, np.float64)
     if pts.shape[0] == 0:
         return out
@@ -393,7 +404,11 @@ class OnlineController:
         cfg_ = cfg
         self._init = jax.jit(lambda p, o: ctl.init_state(cfg_, p, o, self.dtype))
         if exported is None:
-            self._step = jax.jit(lambda p, c, o, ss, zs: ctl.step(cfg_, p, c, o, ss, zs))
+            def step(p, c, o, ss, zs):  # the same outputs as the serialized function
+                u, c1, info = ctl.step(cfg_, p, c, o, ss, zs)
+                return u, c1, {"kappa": info.kappa, "td_delta": info.td_delta, "qp_status": info.qp_status, "flags": info.flags}
+
+            self._step = jax.jit(step)
         else:
             _, _, (tp, tcs, to, n_p, n_c, n_o) = flat_step(cfg, self.dtype)
             self._treedefs = (tcs, n_c)
@@ -420,10 +435,7 @@ class OnlineController:
         man, cfg, params = load_bundle(bundle, dt)
         exported = None
         if use_function:
-            exported = load_function(bundle, man)
-            fdt = jnp.dtype(man["function"]["dtype"])
-            if fdt != dt:
-                raise BundleError(f"{bundle}: the serialized function is {fdt.name}; dtype={dt.name} was asked for")
+            exported = load_function(bundle, man, dt.name)
         return cls(cfg, params, man, dt, exported, **kw)
 
     def reset(self, s_star=None, Z_star=None) -> None:
@@ -461,7 +473,7 @@ class OnlineController:
             raise ValueError(f"base_pose: expected [x, y, theta], got shape {np.shape(base_pose)}")
         if (lidar_ranges is None) == (lidar_points is None):
             raise ValueError("lidar: give exactly one of lidar_ranges (per beam) or lidar_points (P, 2)")
-        ranges = lidar_ranges if lidar_ranges is not None else ranges_from_points(self.cfg, lidar_points)
+        ranges = lidar_ranges if lidar_ranges is not None else ranges_from_points(self.cfg, lidar_points, dt)
         scan = scan_from_ranges(self.cfg, ranges, dt)
         vis = np.all(np.isfinite(s.reshape(4, 2)), axis=1) if visible is None else np.asarray(visible, bool).reshape(4)
         return ctl.Observation(s=jnp.asarray(s), visible=jnp.asarray(vis), lidar=jax.tree_util.tree_map(jnp.asarray, scan),

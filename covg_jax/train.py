@@ -31,8 +31,9 @@ windows from it (objective, TD loss, collision / FOV rates).
 
 Everything random comes from ``train.seed`` (update keys), ``train.train_seed`` and
 ``train.val_seed`` (scenes), so a run is reproducible and ``--resume`` reproduces an uninterrupted
-run (the buffers are rebuilt deterministically; params, optimizer state, target critic, PRNG key
-and step come from the checkpoint).
+run (params, optimizer state, target critic, PRNG key and step come from the checkpoint; the start
+buffers are saved once in ``out/buffers`` and reloaded, or collected again deterministically if
+that checkpoint is bad).
 """
 
 from __future__ import annotations
@@ -97,7 +98,8 @@ class TrainConfig:
     rbf_updates: int = 30
     rbf_batch: int = 16
     rbf_window: int = 4
-    rbf_lr: float = 0.05
+    rbf_lr: float = 0.02  # weights and bias
+    rbf_shape_lr: float = 0.002  # centres and log-widths (the map is far more sensitive to them)
     learn_centres: bool = True
     learn_widths: bool = True
     grad_clip: float = 1.0
@@ -130,7 +132,7 @@ class TrainConfig:
                 bad(n, "must be >= 0")
         if self.collect_stride > self.collect_steps:
             bad("collect_stride", f"must be <= train.collect_steps ({self.collect_steps})")
-        for n in ("critic_lr", "rbf_lr", "grad_clip"):
+        for n in ("critic_lr", "rbf_lr", "rbf_shape_lr", "grad_clip"):
             if not getattr(self, n) > 0:
                 bad(n, "must be > 0")
         if not 0 < self.target_tau <= 1:
@@ -393,7 +395,11 @@ def critic_optimizer(tc: TrainConfig):
 
 
 def rbf_optimizer(tc: TrainConfig):
-    return optax.chain(optax.clip_by_global_norm(tc.grad_clip), optax.adam(tc.rbf_lr))
+    """Adam with a learning rate per group: ``rbf_lr`` for the weights and the bias,
+    ``rbf_shape_lr`` for the centres and log-widths."""
+    labels = adp.RBFParams(centres="shape", log_widths="shape", weights="out", bias="out")
+    return optax.chain(optax.clip_by_global_norm(tc.grad_clip),
+                       optax.multi_transform({"out": optax.adam(tc.rbf_lr), "shape": optax.adam(tc.rbf_shape_lr)}, labels))
 
 
 def polyak(target, new, tau: float):
@@ -534,6 +540,36 @@ def build_buffers(cfg: Config, tc: TrainConfig, dtype, params0) -> tuple[Slot, S
     return train_buf, val_buf
 
 
+def _buffer_template(cfg: Config, tc: TrainConfig, dtype) -> Slot:
+    """A one-entry buffer with the structure and dtypes of a real one (for restoring it)."""
+    from .scene import scene_from_config
+
+    sc = jax.tree_util.tree_map(lambda a: a[None], scene_from_config(cfg, dtype))
+    return initial_slots(cfg, ctl.init_params(cfg, dtype), sc, jax.random.PRNGKey(0))
+
+
+def cached_buffers(cfg: Config, tc: TrainConfig, out: Path) -> tuple[Slot, Slot]:
+    """The start buffers of a run, collected in the first stage's dtype and saved to
+    ``out/buffers`` (orbax, hash-checked) so a resume does not collect them again."""
+    dtype = tc.stage_dtype(tc.stages()[0])
+    ck = Checkpointer(out / "buffers", keep=1)
+    try:
+        if ck.scan()[0]:
+            t = _buffer_template(cfg, tc, dtype)
+            try:
+                _, b, _ = ck.restore_latest({"train": t, "val": t}, exact_shapes=False)
+                return jax.tree_util.tree_map(jnp.asarray, b["train"]), jax.tree_util.tree_map(jnp.asarray, b["val"])
+            except CheckpointError as exc:
+                import warnings
+
+                warnings.warn(f"{exc}; collecting the start buffers again", stacklevel=2)
+        tb, vb = build_buffers(cfg, tc, dtype, ctl.init_params(cfg, dtype))
+        ck.save(0, {"train": tb, "val": vb}, extra={"kind": "start buffers"})
+        return tb, vb
+    finally:
+        ck.close()
+
+
 def _write_curves(out: Path, stage: str, rows: list[dict]) -> None:
     if not rows:
         return
@@ -649,6 +685,10 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
         existing = [s for s in tc.stages() if Checkpointer(out / s / "ckpt").scan()[0]]
         if existing:
             raise CheckpointError(f"{out} already holds checkpoints ({existing}): pass --resume to continue, or choose another --out")
+        if (out / "buffers").exists():  # start buffers of an earlier, unfinished run: collect anew
+            import shutil
+
+            shutil.rmtree(out / "buffers")
         save_run_config(out, cfg, tc, raw or {})
     params = ctl.init_params(cfg, jnp.float32)
     summary: dict = {"stages": {}, "out": str(out)}
@@ -670,8 +710,8 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
             ck.close()
             continue
         t0 = time.perf_counter()
-        if not buffers:  # collected once, in the first stage's dtype, and cast for the others
-            buffers["base"] = build_buffers(cfg, tc, dtype, ctl.init_params(cfg, dtype))
+        if not buffers:  # collected once (in the first stage's dtype, cached in out/buffers), cast for the others
+            buffers["base"] = cached_buffers(cfg, tc, out)
         train_buf, val_buf = (cast_floats(b, dtype) for b in buffers["base"])
         t_buf = time.perf_counter() - t0
         val_slots = sample_slots(val_buf, jax.random.PRNGKey(tc.val_seed + 7919), tc.val_batch)
@@ -736,10 +776,18 @@ def final_params(out: str | Path) -> tuple[Config, TrainConfig, ctl.ControllerPa
         ck = Checkpointer(out / stage / "ckpt", keep=tc.keep)
         if not ck.scan()[0]:
             continue
-        template = initial_state(cfg, tc, stage, ctl.init_params(cfg, jnp.float32))
         try:
-            step, state, meta = ck.restore_latest(template)
+            step, named, meta = ck.restore_latest(None)  # by name: independent of the optimizer state's layout
         finally:
             ck.close()
-        return cfg, tc, jax.tree_util.tree_map(np.asarray, state["params"]), {"stage": stage, "step": int(step)}
+        template = ctl.init_params(cfg, jnp.float32)
+        flat, treedef = jax.tree_util.tree_flatten_with_path(template)
+        leaves = []
+        for path, t in flat:
+            key = "['params']" + jax.tree_util.keystr(path)
+            if key not in named or named[key].shape != t.shape:
+                raise CheckpointError(f"checkpoint step {step} in {ck.directory} has no parameter {key} of shape {t.shape}")
+            leaves.append(named[key])
+        params = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
+        return cfg, tc, params, {"stage": stage, "step": int(step)}
     raise CheckpointError(f"no checkpoint found under {out} (stages {list(tc.stages())})")

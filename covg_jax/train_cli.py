@@ -51,7 +51,7 @@ def _cmd_export(args) -> int:
     try:
         from . import export
 
-        path = export.export_checkpoint(args.checkpoint, args.out, dtype=args.dtype, with_function=not args.no_function)
+        path = export.export_checkpoint(args.checkpoint, args.out, dtype=tuple(args.dtype), with_function=not args.no_function)
     except (ConfigError, CheckpointError, export.BundleError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -73,6 +73,7 @@ def register(subparsers) -> None:
     e = subparsers.add_parser("export", help="write a deployable bundle from a training output folder (docs/export.md)")
     e.add_argument("checkpoint", help="training output folder (covg train --out DIR)")
     e.add_argument("--out", required=True, help="bundle folder to write")
-    e.add_argument("--dtype", default="float64", choices=("float64", "float32"), help="dtype of the serialized step function")
+    e.add_argument("--dtype", default=["float64"], nargs="+", choices=("float64", "float32"),
+                   help="dtype(s) of the serialized step function(s); the first is the bundle's default")
     e.add_argument("--no-function", action="store_true", help="parameters and manifest only, no serialized jax.export function")
     e.set_defaults(func=_cmd_export)
