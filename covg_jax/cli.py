@@ -111,6 +111,30 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _cmd_reproduce(args) -> int:
+    from pathlib import Path
+
+    if args.target == "paper-a":
+        from . import reproduce
+
+        if args.scenes < 1 or args.hw_reps < 1:
+            raise ConfigError("--scenes/--hw-reps", (args.scenes, args.hw_reps), "must be >= 1")
+        out = Path(args.out or "out/paper_a")
+        summary = reproduce.reproduce_paper_a(
+            out, scenes=args.scenes, hw_reps=args.hw_reps, random_full_rate=args.random_full, progress=not args.no_progress,
+            sim_steps=args.steps, hw_steps=args.steps, random_steps=args.steps,
+        )
+        print((out / "report.md").read_text())
+        print(json.dumps(summary["timings"]))
+        return 0
+    from .nmpc import cli as nmpc_cli
+
+    out = Path(args.out or "out/paper_b")
+    summary = nmpc_cli.reproduce(out, quick=args.quick)
+    print(json.dumps(summary, indent=2, default=str))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="covg", description="CoVG-MPC visual servoing in JAX")
     sub = p.add_subparsers(dest="command", required=True)
@@ -148,6 +172,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="out/run")
     r.add_argument("--float64", action="store_true")
     r.set_defaults(func=_cmd_run)
+
+    q = sub.add_parser("reproduce", help="regenerate a paper's tables and figures (paper-a: CoVG-MPC; paper-b: IBVS-NMPC)")
+    q.add_argument("target", choices=("paper-a", "paper-b"))
+    q.add_argument("--out", default=None, help="output folder (default out/paper_a or out/paper_b)")
+    q.add_argument("--scenes", type=int, default=1000, help="paper-a: random scenes of the randomized comparison")
+    q.add_argument("--hw-reps", type=int, default=100, help="paper-a: repetitions of the hardware-style run")
+    q.add_argument("--random-full", action="store_true", help="paper-a: randomized comparison at the full 20 Hz, H = 10 (hours)")
+    q.add_argument("--steps", type=int, default=None, help="paper-a: override every episode length (smoke runs)")
+    q.add_argument("--quick", action="store_true", help="paper-b: a small smoke run")
+    q.add_argument("--no-progress", action="store_true")
+    q.set_defaults(func=_cmd_reproduce)
     return p
 
 

@@ -342,7 +342,7 @@ class PPCConfig:
 class MPCHCConfig:
     """MPC with hard obstacle constraints (paper A section IV.A, baselines/mpc_hc.py)."""
 
-    sqp_iters: int = _f(3, ge=1)  # SQP iterations per control step (one QP each)
+    sqp_iters: int = _f(2, ge=1)  # SQP iterations per control step (one QP each)
     num_points: int = _f(12, ge=1)  # obstacle points kept: the nearest lidar hit in each of this many sectors
     max_point_range: float = _f(3.0, gt=0.0)  # hits farther than this are not constrained (m)
     trust_v: float = _f(0.3, gt=0.0)  # SQP trust region on each v_i (m/s)

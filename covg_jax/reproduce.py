@@ -40,6 +40,12 @@ PAPER_SIM = {  # paper A section IV.A, Fig. 3b and text
     "mpc_hc": "no feasible solution, stalls before the obstacles, error plateaus ~2.0",
     "ppc_ibvs": "collides with the upcoming obstacle, error oscillates ~0.3",
 }
+# The randomized comparison runs paper_sim at 10 Hz with H = 5 (the same 0.5 s prediction time as
+# H = 10 at 20 Hz): a QP of n = 25, m = 195 instead of 50 x 390 costs ~8x less, which is what lets
+# 8 methods x 1000 scenes x 30 s fit in the 30-minute budget on 2 cores. On the paper scene this
+# variant gives the same outcomes as the full-rate one (docs/paper_a.md). ``--random-full`` keeps
+# the full-rate config instead.
+RANDOM_OVERRIDES = {"sim.dt": 0.1, "controller.horizon": 5, "sim.steps": 300}
 PAPER_HW = {"min_obstacle_distance_m": 0.51, "safety_threshold_m": 0.3, "rmse_px": 2.17, "fov_violation_rate": 0.0, "qp_failure_rate": 0.0}
 
 
@@ -256,13 +262,15 @@ def hardware(out: Path, reps: int = 100, steps: int | None = None, seed: int = 0
 # 3. randomized comparison
 # --------------------------------------------------------------------------------------------
 def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: int = 1, methods=ALL_METHODS,
-               dtype=jnp.float32, progress: bool = True) -> dict:
+               dtype=jnp.float32, progress: bool = True, full_rate: bool = False) -> dict:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     base = resolve_config("paper_sim")
+    if not full_rate:
+        base = replace(base, **RANDOM_OVERRIDES)
     if steps is not None:
         base = replace(base, **{"sim.steps": steps})
     sc = sweep.make_scenes(base, scenes, seed, fixed=False, dtype=dtype)
@@ -314,6 +322,7 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
     table = markdown_table(header, rows)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table_random.md").write_text(table)
+    results["_config"] = {"dt": base.sim.dt, "horizon": base.controller.horizon, "steps": base.sim.steps, "scenes": scenes, "seed": seed}
     (out / "table_random.json").write_text(json.dumps(results, indent=2) + "\n")
 
     fig, ax = plt.subplots(figsize=(10, 4))
@@ -327,7 +336,7 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
         ax.bar(xs + (j - 1.5) * w, rate, w, yerr=[lo, hi], capsize=2, label=k.replace("_", " "))
     ax.set_xticks(xs, [controllers.label(mn) for mn in methods], rotation=20, ha="right", fontsize=8)
     ax.set_ylabel("% of scenes (95% Wilson CI)")
-    ax.set_title(f"Randomized comparison on {scenes} scenes")
+    ax.set_title(f"Randomized comparison on {scenes} scenes ({1 / base.sim.dt:.0f} Hz, H = {base.controller.horizon}, {base.sim.steps * base.sim.dt:.0f} s)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
@@ -337,7 +346,8 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
 
 
 def reproduce_paper_a(out: str | Path = "out/paper_a", scenes: int = 1000, hw_reps: int = 100, sim_steps: int | None = None,
-                      hw_steps: int | None = None, random_steps: int | None = None, progress: bool = True) -> dict:
+                      hw_steps: int | None = None, random_steps: int | None = None, progress: bool = True,
+                      random_full_rate: bool = False, methods=ALL_METHODS, sim_methods=SIM_METHODS) -> dict:
     """All of paper A section IV into ``out`` (see the module docstring); returns the summary."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -345,13 +355,13 @@ def reproduce_paper_a(out: str | Path = "out/paper_a", scenes: int = 1000, hw_re
     timings = {}
     summary = {}
     t = time.perf_counter()
-    summary["simulation"] = simulation(out, sim_steps)["table"]
+    summary["simulation"] = simulation(out, sim_steps, methods=sim_methods)["table"]
     timings["simulation_s"] = time.perf_counter() - t
     t = time.perf_counter()
     summary["hardware"] = hardware(out, hw_reps, hw_steps)["table"]
     timings["hardware_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    summary["randomized"] = randomized(out, scenes, random_steps, progress=progress)["table"]
+    summary["randomized"] = randomized(out, scenes, random_steps, progress=progress, full_rate=random_full_rate, methods=methods)["table"]
     timings["randomized_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
     summary["timings"] = timings
