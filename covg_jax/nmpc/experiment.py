@@ -51,7 +51,7 @@ def xi_bound_of(rep: dict) -> float:
 # pieces
 
 
-def run_ibvs_comparison(cfg: PaperBConfig, state0, p64, dtype=jnp.float64) -> dict:
+def run_ibvs_comparison(cfg: PaperBConfig, state0, p64, dtype=jnp.float64, quick: bool = False) -> dict:
     """Classical IBVS (constant z with L(s, z*), desired L(s*, z*), known z) vs the nominal NMPC,
     no disturbance: the extent of the features and whether any leaves the image box."""
     m, e = cfg.model, cfg.experiment
@@ -60,13 +60,14 @@ def run_ibvs_comparison(cfg: PaperBConfig, state0, p64, dtype=jnp.float64) -> di
     lo, hi = _np(p64.img_lo), _np(p64.img_hi)
     out = {}
     trajs = {}
-    for name, kind in (("ibvs_constant_z", "constant"), ("ibvs_known_z", "known"), ("ibvs_desired_L", "desired")):
+    variants = (("ibvs_constant_z", "constant"), ("ibvs_known_z", "known"), ("ibvs_desired_L", "desired"))
+    for name, kind in variants[:1] if quick else variants:
         r = ibvs.ibvs_rollout_jit(state0, e.ibvs_steps, s_star, m.z_star, m.lam, m.dt, e.ibvs_gain, vmax, kind)
         S = _np(r["s"])
         trajs[name] = S
         out[name] = _extent(S, lo, hi, _np(s_star))
     dirs = jnp.zeros((e.steps, 6), dtype)
-    for kind in ("constant", "known"):
+    for kind in ("constant",) if quick else ("constant", "known"):
         sN, logs = cl.nmpc_closed_loop_jit(p64, state0, dirs, 0.0, kind, m.z_star, "twist")
         S = np.concatenate([_np(logs.s), _np(cl.observe(sN, m.lam)[0])[None]])
         trajs[f"nmpc_{kind}_z"] = S
@@ -152,7 +153,7 @@ def run_monte_carlo(cfg: PaperBConfig, state0, xi_bound: float, runs: int, margi
         })
     return {"steps": e.mc_steps, "stay_window": e.mc_window, "start": e.mc_start, "scp_iters": e.mc_scp_iters,
             "qp_max_iter": e.mc_qp_max_iter, "dtype": jnp.dtype(dtype).name, "z_model": e.mc_z_model,
-            "disturbance": e.disturbance, "xi_bound": xi_bound, "wall_s": wall, "solves": int(len(ratios) * runs * e.steps),
+            "disturbance": e.disturbance, "xi_bound": xi_bound, "wall_s": wall, "solves": int(len(ratios) * runs * e.mc_steps),
             "rows": rows}
 
 
@@ -248,13 +249,16 @@ def fig_mc(mc, path):
     plt = _plt()
     r = [row["ratio"] for row in mc["rows"]]
     sh = [row["share_end_and_stay"] for row in mc["rows"]]
+    se = [row["share_within_eps0_at_end"] for row in mc["rows"]]
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    ax.plot(r, sh, "o-")
+    ax.plot(r, sh, "o-", label="ends and stays in the 0.025 circles")
+    ax.plot(r, se, "s--", label="|e| <= eps0 at the end")
     ax.axvline(1.0, color="k", ls="--", lw=0.8, label="eq. B17 bound")
     ax.set_xlabel("xi_bar / xi_bound")
-    ax.set_ylabel("share of runs that end and stay in E")
+    ax.set_ylabel("share of runs")
     ax.set_ylim(-0.02, 1.02)
-    ax.set_title(f"Monte Carlo, {mc['rows'][0]['runs']} runs per level", fontsize=9)
+    ax.set_title(f"Monte Carlo, {mc['rows'][0]['runs']} runs per level, {mc['disturbance']} disturbance, "
+                 f"{mc['z_model']} z", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -310,7 +314,7 @@ def reproduce(cfg: PaperBConfig, out: Path, quick: bool = False, runs: int | Non
     # one parameter set per z model (the numerical tightening C_f differs)
     p64 = {case: nmpc.make_params(cfg, margins=margins[case]) for case in ("constant", "known")}
     t = time.time()
-    ibvs_res, ibvs_trajs = run_ibvs_comparison(cfg, state0, p64["constant"])
+    ibvs_res, ibvs_trajs = run_ibvs_comparison(cfg, state0, p64["constant"], quick=quick)
     timings["ibvs_comparison_s"] = time.time() - t
     t = time.time()
     levels, ltrajs = {}, {}
