@@ -550,21 +550,28 @@ def _buffer_template(cfg: Config, tc: TrainConfig, dtype) -> Slot:
 
 def cached_buffers(cfg: Config, tc: TrainConfig, out: Path) -> tuple[Slot, Slot]:
     """The start buffers of a run, collected in the first stage's dtype and saved to
-    ``out/buffers`` (orbax, hash-checked) so a resume does not collect them again."""
+    ``out/buffers`` (orbax, hash-checked) so a resume does not collect them again; reused only
+    when the config and the collection settings (seeds, scene counts, steps, stride, dtype) match."""
+    import hashlib
+    import warnings
+
     dtype = tc.stage_dtype(tc.stages()[0])
+    what = {"config": config_to_dict(cfg), "dtype": jnp.dtype(dtype).name, **{k: getattr(tc, k) for k in (
+        "train_seed", "val_seed", "collect_scenes", "collect_steps", "collect_stride", "val_scenes")}}
+    key = hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()
     ck = Checkpointer(out / "buffers", keep=1)
     try:
         if ck.scan()[0]:
             t = _buffer_template(cfg, tc, dtype)
             try:
-                _, b, _ = ck.restore_latest({"train": t, "val": t}, exact_shapes=False)
-                return jax.tree_util.tree_map(jnp.asarray, b["train"]), jax.tree_util.tree_map(jnp.asarray, b["val"])
+                _, b, meta = ck.restore_latest({"train": t, "val": t}, exact_shapes=False)
+                if meta.get("extra", {}).get("key") == key:
+                    return jax.tree_util.tree_map(jnp.asarray, b["train"]), jax.tree_util.tree_map(jnp.asarray, b["val"])
+                warnings.warn(f"{out / 'buffers'}: start buffers of other collection settings; collecting them again", stacklevel=2)
             except CheckpointError as exc:
-                import warnings
-
                 warnings.warn(f"{exc}; collecting the start buffers again", stacklevel=2)
         tb, vb = build_buffers(cfg, tc, dtype, ctl.init_params(cfg, dtype))
-        ck.save(0, {"train": tb, "val": vb}, extra={"kind": "start buffers"})
+        ck.save(0, {"train": tb, "val": vb}, extra={"kind": "start buffers", "key": key})
         return tb, vb
     finally:
         ck.close()
@@ -591,8 +598,8 @@ def _write_curves(out: Path, stage: str, rows: list[dict]) -> None:
         import matplotlib.pyplot as plt
 
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-        u = [r["update"] for r in rows]
-        axes[0].plot(u, [r["loss"] for r in rows], label="train loss")
+        tr = [r for r in rows if r.get("loss", "") != ""]
+        axes[0].plot([r["update"] for r in tr], [r["loss"] for r in tr], label="train loss (batch before its update)")
         axes[0].set_yscale("log")
         axes[0].set_xlabel("update")
         axes[0].set_title(f"{stage}: training loss ({'TD, eq. 47' if stage == 'critic' else 'closed-loop objective J'})")
@@ -685,10 +692,6 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
         existing = [s for s in tc.stages() if Checkpointer(out / s / "ckpt").scan()[0]]
         if existing:
             raise CheckpointError(f"{out} already holds checkpoints ({existing}): pass --resume to continue, or choose another --out")
-        if (out / "buffers").exists():  # start buffers of an earlier, unfinished run: collect anew
-            import shutil
-
-            shutil.rmtree(out / "buffers")
         save_run_config(out, cfg, tc, raw or {})
     params = ctl.init_params(cfg, jnp.float32)
     summary: dict = {"stages": {}, "out": str(out)}
@@ -725,6 +728,9 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
             bar = tqdm(total=n_updates, initial=start, unit="update", desc=f"train {stage}", dynamic_ncols=True)
         t_upd = 0.0
         last_val: dict = {}
+        if start == 0 and n_updates > 0 and (stop_after is None or done_updates < stop_after):  # the starting point of the curves
+            last_val = _host(validate(state["params"], val_slots, val_key))
+            rows.append({"update": 0, **{f"val_{k}": v for k, v in last_val.items()}, "wall_s": time.perf_counter() - t0})
         try:
             for i in range(start, n_updates):
                 if stop_after is not None and done_updates >= stop_after:
@@ -756,7 +762,7 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
         params = state["params"]
         summary["stages"][stage] = {
             "updates": int(state["step"]), "buffer_s": t_buf, "update_s": t_upd,
-            "updates_run": len([r for r in rows if r["update"] > start]),
+            "updates_run": len([r for r in rows if r["update"] > start and "loss" in r]),
             "last": rows[-1] if rows else None,
             "buffer_entries": int(train_buf.alive.shape[0]), "buffer_alive": int(np.sum(np.asarray(train_buf.alive))),
         }

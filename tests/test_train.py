@@ -86,7 +86,7 @@ def test_resume_equals_uninterrupted(runs):
     # same learning curve rows
     a = (d / "full" / "curves_critic.csv").read_text().splitlines()
     b = (d / "part" / "curves_critic.csv").read_text().splitlines()
-    assert len(a) == len(b) == 5
+    assert len(a) == len(b) == 6  # header, the validation at update 0, 4 updates
     col = a[0].split(",").index("wall_s")
     drop = lambda r: [v for i, v in enumerate(r.split(",")) if i != col]  # noqa: E731
     assert [drop(r) for r in a[1:]] == [drop(r) for r in b[1:]]
