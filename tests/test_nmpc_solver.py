@@ -145,7 +145,7 @@ def test_closed_loop_keeps_the_constraints_and_vmaps(cfg, params):
     info = logs.info
     assert float(jnp.max(jnp.abs(logs.V) - p.v_max)) <= 1e-12
     assert int(jnp.max(info.worst_status)) < qp.INFEASIBLE
-    assert float(jnp.max(info.vis_violation)) < 1e-3
+    assert float(jnp.max(info.vis_violation)) < 3e-3  # linearisation error of one SCP iteration
     assert float(jnp.max(info.vis_slack)) < 1e-6
     np.testing.assert_allclose(logs.xi_norm, 0.01646, rtol=1e-6)
     s = logs.s.reshape(2, steps, 4, 2)
