@@ -87,6 +87,19 @@ def paper_pose_residuals(cfg) -> list[dict]:
     return out
 
 
+def printed_pose_state(cfg, angles: str = "rad", order: str = "zyx", dtype=jnp.float64) -> CameraState:
+    """Camera state of the printed P_init/Oc read as target-in-camera pose (position, roll-pitch-yaw
+    with R = Rz Ry Rx for order "zyx"); its features differ from the printed ones (see
+    `paper_pose_residuals`) but it is a valid scene: every feature starts inside the image box."""
+    m = cfg.model
+    wP = np.asarray(target_points(m.target_edge, jnp.float64))
+    pose = np.asarray(m.paper_initial_pose)
+    ang = pose[3:] if angles == "rad" else np.deg2rad(pose[3:])
+    cRw = _rpy_matrix(ang, order)
+    return CameraState(wRc=jnp.asarray(cRw.T, dtype), wtc=jnp.asarray(-cRw.T @ pose[:3], dtype),
+                       wP=jnp.asarray(wP, dtype))
+
+
 def desired_state(cfg, dtype=jnp.float64) -> CameraState:
     """The desired pose: camera at (0, 0, -z*) facing the target (s = s*)."""
     wP = target_points(cfg.model.target_edge, dtype)

@@ -52,26 +52,32 @@ def xi_bound_of(rep: dict) -> float:
 
 
 def run_ibvs_comparison(cfg: PaperBConfig, state0, p64, dtype=jnp.float64, quick: bool = False) -> dict:
-    """Classical IBVS (constant z with L(s, z*), desired L(s*, z*), known z) vs the nominal NMPC,
-    no disturbance: the extent of the features and whether any leaves the image box."""
+    """Classical IBVS (constant z with L(s, z*), known z, desired L(s*, z*)) vs the nominal NMPC,
+    no disturbance, from two scenes: the PnP pose of the printed features, and the printed pose read
+    in radians with R = Rz Ry Rx.  Reports the extent of the features and whether any leaves the box."""
     m, e = cfg.model, cfg.experiment
     vmax = jnp.asarray(np.r_[cfg.limits.T_max, cfg.limits.w_max], dtype)
     s_star = jnp.asarray(m.s_star, dtype)
     lo, hi = _np(p64.img_lo), _np(p64.img_hi)
-    out = {}
-    trajs = {}
+    out, trajs = {}, {}
+    scenes = {"pnp_pose": state0}
+    if not quick:
+        scenes["printed_pose_rad_zyx"] = cl.printed_pose_state(cfg, "rad", "zyx", dtype)
     variants = (("ibvs_constant_z", "constant"), ("ibvs_known_z", "known"), ("ibvs_desired_L", "desired"))
-    for name, kind in variants[:1] if quick else variants:
-        r = ibvs.ibvs_rollout_jit(state0, e.ibvs_steps, s_star, m.z_star, m.lam, m.dt, e.ibvs_gain, vmax, kind)
-        S = _np(r["s"])
-        trajs[name] = S
-        out[name] = _extent(S, lo, hi, _np(s_star))
     dirs = jnp.zeros((e.steps, 6), dtype)
-    for kind in ("constant",) if quick else ("constant", "known"):
-        sN, logs = cl.nmpc_closed_loop_jit(p64, state0, dirs, 0.0, kind, m.z_star, "twist")
-        S = np.concatenate([_np(logs.s), _np(cl.observe(sN, m.lam)[0])[None]])
-        trajs[f"nmpc_{kind}_z"] = S
-        out[f"nmpc_{kind}_z"] = _extent(S, lo, hi, _np(s_star))
+    for scene, st in scenes.items():
+        for name, kind in variants[:1] if quick else variants:
+            r = ibvs.ibvs_rollout_jit(st, e.ibvs_steps, s_star, m.z_star, m.lam, m.dt, e.ibvs_gain, vmax, kind)
+            S = _np(r["s"])
+            trajs[f"{scene}/{name}"] = S
+            out[f"{scene}/{name}"] = _extent(S, lo, hi, _np(s_star))
+        for kind in ("constant",) if quick else ("constant", "known"):
+            sN, logs = cl.nmpc_closed_loop_jit(p64, st, dirs, 0.0, kind, m.z_star, "twist")
+            S = np.concatenate([_np(logs.s), _np(cl.observe(sN, m.lam)[0])[None]])
+            trajs[f"{scene}/nmpc_{kind}_z"] = S
+            out[f"{scene}/nmpc_{kind}_z"] = _extent(S, lo, hi, _np(s_star))
+            out[f"{scene}/nmpc_{kind}_z"]["qp_nonfinite_or_infeasible"] = int(np.sum(_np(logs.info.worst_status) >= 2))
+            out[f"{scene}/nmpc_{kind}_z"]["vis_slack_steps"] = int(np.sum(_np(logs.info.vis_slack) > 1e-6))
     return out, trajs
 
 
@@ -233,13 +239,22 @@ def fig_level(cfg, name, tr, lev_res, path):
 def fig_ibvs(cfg, trajs, path):
     plt = _plt()
     s_star = np.asarray(cfg.model.s_star)
-    fig, axes = plt.subplots(1, len(trajs), figsize=(4 * len(trajs), 3.6))
-    for ax, (name, S) in zip(axes, trajs.items()):
-        _image_axes(ax, cfg, s_star, cfg.nmpc.terminal_circle)
-        for i in range(4):
-            ax.plot(S[:, 2 * i], S[:, 2 * i + 1], lw=1)
-            ax.plot(S[0, 2 * i], S[0, 2 * i + 1], "bo", ms=4)
-        ax.set_title(name, fontsize=9)
+    scenes = sorted({k.split("/")[0] for k in trajs}, key=lambda x: x != "pnp_pose")
+    cols = max(sum(k.startswith(sc + "/") for k in trajs) for sc in scenes)
+    fig, axes = plt.subplots(len(scenes), cols, figsize=(3.6 * cols, 3.3 * len(scenes)), squeeze=False)
+    for r, sc in enumerate(scenes):
+        names = [k for k in trajs if k.startswith(sc + "/")]
+        for c in range(cols):
+            ax = axes[r, c]
+            if c >= len(names):
+                ax.axis("off")
+                continue
+            S = trajs[names[c]]
+            _image_axes(ax, cfg, s_star, cfg.nmpc.terminal_circle)
+            for i in range(4):
+                ax.plot(S[:, 2 * i], S[:, 2 * i + 1], lw=1)
+                ax.plot(S[0, 2 * i], S[0, 2 * i + 1], "bo", ms=4)
+            ax.set_title(names[c], fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -394,7 +409,7 @@ def results_markdown(r: dict) -> str:
     L.append(f"printed pose, best of the conventions tried ({best['angles']}, {best['order']}): residual {best['residual_norm']:.3g}")
     L.append("")
     L.append("## Classical IBVS vs NMPC (no disturbance)")
-    L.append("| controller | u range | v range | left image | final max abs error |")
+    L.append("| scene/controller | u range | v range | left image | final max abs error |")
     L.append("|---|---|---|---|---|")
     for k, v in r["ibvs_comparison"].items():
         L.append(f"| {k} | [{v['u_min']:.3f}, {v['u_max']:.3f}] | [{v['v_min']:.3f}, {v['v_max']:.3f}] | "
