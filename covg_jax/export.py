@@ -299,11 +299,18 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, dtype: str = "flo
 # Default parameters for sweeps
 # --------------------------------------------------------------------------------------------
 
-# config sections that the learned parameters depend on (sim.steps, seeds, scene, batching and the
-# controller's name do not change what the parameters mean)
+# What the learned parameters depend on: the camera, robot and lidar, the control period, and the
+# CoVG-MPC cost and guidance settings below. Not compared: the controller's name, the QP solver's
+# numerics (controller.qp: iteration caps, loop kind, tolerances change how exactly the same QP is
+# solved, not the cost the parameters were fitted for), the baselines' sections (ibvs, ppc,
+# mpc_hc, ...), sim.steps, seeds, the scene and batching.
+COVG_CONTROLLER_KEYS = ("horizon", "q_track", "q_theta", "r", "s", "gain_k", "alpha", "mu", "lambda_g", "lambda_b",
+                        "pixel_scale", "border_band_px", "border_gain", "unreliable_weight", "corridor_speed_limit",
+                        "vicg", "adp", "depth")
+
+
 def _param_relevant(d: dict) -> dict:
-    c = dict(d["controller"])
-    c.pop("name", None)
+    c = {k: d["controller"].get(k) for k in COVG_CONTROLLER_KEYS}
     return {"camera": d["camera"], "robot": d["robot"], "lidar": d["lidar"], "controller": c, "dt": d["sim"]["dt"]}
 
 
@@ -316,8 +323,8 @@ def compatible(cfg: Config, bundle_cfg: Config) -> bool:
 
 def default_params(cfg: Config, dtype=jnp.float32, directory: str | Path | None = None) -> ctl.ControllerParams | None:
     """The committed trained parameters (``checkpoints/*/``) whose config matches ``cfg`` in the
-    camera, robot, lidar, controller (except its name) sections and ``sim.dt``; ``None`` if none
-    does. A committed bundle that fails its checks is warned about and skipped."""
+    camera, robot and lidar sections, ``sim.dt`` and the CoVG-MPC controller settings
+    (:data:`COVG_CONTROLLER_KEYS`); ``None`` if none does. A committed bundle that fails its checks is warned about and skipped."""
     d = Path(directory) if directory is not None else CHECKPOINTS_DIR
     if not d.is_dir():
         return None

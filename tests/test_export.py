@@ -102,7 +102,9 @@ def test_default_params_matches_config(tmp_path):
     np.testing.assert_allclose(np.asarray(p.critic.L_risk), np.asarray(_trained_like(CFG).critic.L_risk), rtol=1e-6)
     # sim.steps / seeds / controller name do not matter; the controller's settings do
     assert export.default_params(replace(CFG, **{"sim.steps": 17, "sim.seed": 3}), directory=tmp_path / "ck") is not None
+    assert export.default_params(replace(CFG, **{"controller.qp.max_iter": 40}), directory=tmp_path / "ck") is not None
     assert export.default_params(replace(CFG, **{"controller.horizon": 5}), directory=tmp_path / "ck") is None
+    assert export.default_params(replace(CFG, **{"controller.q_theta": 0.0}), directory=tmp_path / "ck") is None
     assert export.default_params(replace(CFG, **{"controller.adp.enabled": False}), directory=tmp_path / "ck") is None
     assert export.default_params(CFG, directory=tmp_path / "none") is None
 
