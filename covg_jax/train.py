@@ -473,7 +473,7 @@ def _rbf_update_fn(cfg: Config, tc: TrainConfig):
         g = jax.tree_util.tree_map(lambda a, m: a * m, g, _rbf_mask(tc, params.rbf))
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(g)]))
         g = jax.tree_util.tree_map(lambda a: jnp.where(finite, a, 0.0), g)
-        gnorm = optax.global_norm(g)
+        gnorm = jnp.sqrt(sum(jnp.sum(a**2) for a in jax.tree_util.tree_leaves(g)))
         upd, opt_state = opt.update(g, state["opt_state"], params.rbf)
         upd = jax.tree_util.tree_map(lambda a: jnp.where(finite, a, 0.0), upd)
         rbf = optax.apply_updates(params.rbf, upd)

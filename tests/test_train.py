@@ -134,3 +134,6 @@ def test_both_stages_resume_equals_uninterrupted_and_rbf_moves(tmp_path):
     assert _leaves_equal(full["params"], res["params"])
     assert full["params"].rbf.weights.dtype == jnp.float64
     assert all(np.isfinite(np.asarray(a)).all() for a in jax.tree_util.tree_leaves(full["params"]))
+    init = ctl.init_params(cfg, jnp.float64).rbf
+    assert not np.allclose(np.asarray(full["params"].rbf.weights), np.asarray(init.weights))  # the gradient through the QP moved the map
+    assert full["stages"]["rbf"]["last"]["grad_norm"] > 0 and not full["stages"]["rbf"]["last"]["skipped"]
