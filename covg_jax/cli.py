@@ -76,7 +76,7 @@ def _cmd_sweep(args) -> int:
     dtype = _dtype(args)
     summary = sweep.run_sweep(
         cfg, scenes=args.scenes, seed=args.seed, out_dir=args.out, controller=args.controller, fixed=args.fixed_scene, dtype=dtype,
-        progress=not args.no_progress, plot_episodes=args.plot_episodes,
+        progress=not args.no_progress, plot_episodes=args.plot_episodes, params="untrained" if args.untrained else None,
     )
     print(json.dumps(summary, indent=2))
     print(f"wrote {args.out}/per_scene.csv, summary.json and figures")
@@ -130,7 +130,7 @@ def _cmd_reproduce(args) -> int:
     from .nmpc import cli as nmpc_cli
 
     out = Path(args.out or "out/paper_b")
-    summary = nmpc_cli.reproduce(out, quick=args.quick)
+    summary = nmpc_cli.reproduce(out, quick=args.quick, runs=args.runs)
     print(json.dumps(summary, indent=2, default=str))
     return 0
 
@@ -161,6 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--fixed-scene", action="store_true", help="the configured scene with jittered start poses, not random scenes")
     w.add_argument("--float64", action="store_true", help="run in float64 (default float32)")
     w.add_argument("--plot-episodes", type=int, default=8, help="episodes re-run with trajectories for the figures")
+    w.add_argument("--untrained", action="store_true", help="the untrained default parameters, not the committed trained bundle")
     w.add_argument("--no-progress", action="store_true")
     w.set_defaults(func=_cmd_sweep)
 
@@ -181,8 +182,15 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--random-full", action="store_true", help="paper-a: randomized comparison at the full 20 Hz, H = 10 (hours)")
     q.add_argument("--steps", type=int, default=None, help="paper-a: override every episode length (smoke runs)")
     q.add_argument("--quick", action="store_true", help="paper-b: a small smoke run")
+    q.add_argument("--runs", type=int, default=None, help="paper-b: Monte-Carlo runs per disturbance level (default: the config's)")
     q.add_argument("--no-progress", action="store_true")
     q.set_defaults(func=_cmd_reproduce)
+
+    from . import train_cli
+    from .nmpc import cli as nmpc_cli
+
+    train_cli.register(sub)  # covg train, covg export (docs/training.md, docs/export.md)
+    nmpc_cli.register(sub)  # covg iss-bound (paper B, docs/paper_b.md)
     return p
 
 

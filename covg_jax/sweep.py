@@ -97,6 +97,23 @@ def write_csv(path: Path, metrics: sim.EpisodeMetrics) -> None:
             w.writerow(row)
 
 
+def resolve_params(cfg: Config, params, dtype=jnp.float32):
+    """``(params, source)``: given parameters; ``"untrained"`` for the defaults; or ``None`` for the
+    committed trained bundle of ``checkpoints/`` whose config matches (``export.default_params``),
+    falling back to the untrained defaults when none matches (and for the baselines)."""
+    if params is not None and not isinstance(params, str):
+        return params, "given"
+    if params is None and controllers.method(cfg.controller.name).policy == "covg":
+        from . import export
+
+        trained = export.default_params(cfg, dtype)
+        if trained is not None:
+            return trained, "trained bundle (checkpoints/)"
+    elif isinstance(params, str) and params != "untrained":
+        raise ConfigError("params", params, "expected ControllerParams, None or 'untrained'")
+    return ctl.init_params(cfg, dtype), "untrained defaults"
+
+
 def run_sweep(
     cfg: Config,
     scenes: int,
@@ -108,9 +125,12 @@ def run_sweep(
     mesh=None,
     progress: bool = True,
     plot_episodes: int = 8,
-    params: ctl.ControllerParams | None = None,
+    params: ctl.ControllerParams | str | None = None,
 ) -> dict:
     """Run the sweep; write ``per_scene.csv``, ``summary.json`` and figures to ``out_dir``.
+
+    ``params``: None (default) uses the committed trained bundle when its config matches
+    (``resolve_params``), ``"untrained"`` the defaults, or given ControllerParams.
 
     Outputs are written to a hidden partial folder beside ``out_dir`` and moved into place in one
     rename at the end: an interrupted sweep (Ctrl-C, a crash) leaves the previous complete outputs
@@ -120,7 +140,7 @@ def run_sweep(
         raise ConfigError("--scenes", scenes, "must be >= 1")
     t_start = time.perf_counter()
     cfg = controllers.configure(cfg, controller)
-    params = ctl.init_params(cfg, dtype) if params is None else params
+    params, params_source = resolve_params(cfg, params, dtype)
     sc = make_scenes(cfg, scenes, seed, fixed, dtype)
     keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 2), scenes)
     mesh = sim.scene_mesh() if mesh is None else mesh
@@ -142,6 +162,7 @@ def run_sweep(
             bar.close()
     timings["wall_s"] = time.perf_counter() - t_start
     summary = summarize(cfg, metrics, seed, timings, mesh.size)
+    summary["params"] = params_source
     if out_dir is None:
         return summary
     out = Path(out_dir)
