@@ -62,9 +62,7 @@ def _dtype(args):
 
 
 def _cmd_sweep(args) -> int:
-    from . import sweep
-
-    from . import controllers
+    from . import controllers, sweep
     from .config import replace
 
     cfg = resolve_config(args.config)
@@ -86,7 +84,7 @@ def _cmd_sweep(args) -> int:
 def _cmd_run(args) -> int:
     import jax
 
-    from . import controller as ctl, controllers, plots, sim
+    from . import controllers, plots, sim
     from .scene import scene_from_config
 
     cfg = controllers.configure(resolve_config(args.config), args.controller)
@@ -96,12 +94,14 @@ def _cmd_run(args) -> int:
         cfg = replace(cfg, **{"sim.steps": args.steps})
     dtype = _dtype(args)
     scene = scene_from_config(cfg, dtype)
-    params = ctl.init_params(cfg, dtype)
+    from .sweep import resolve_params
+
+    params, source = resolve_params(cfg, "untrained" if args.untrained else None, dtype)
     traj, m = sim.rollout(cfg, params, scene, jax.random.PRNGKey(args.seed))
     paths = plots.run_figures(cfg, scene, traj, args.out)
     outcome = next((o for o in ("collision", "lost", "stall", "success") if bool(getattr(m, o))), "time-out")
     print(json.dumps({
-        "controller": cfg.controller.name, "outcome": outcome, "steps": int(m.steps),
+        "controller": cfg.controller.name, "params": source, "outcome": outcome, "steps": int(m.steps),
         "final_error_px": float(m.final_error_px), "rmse_px": float(m.rmse_px),
         "min_clearance_m": float(m.min_clearance_m), "path_length_m": float(m.path_length_m),
         "goal_distance_m": float(m.goal_distance_m), "reached_goal_region": bool(m.reached_goal),
@@ -172,6 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--out", default="out/run")
     r.add_argument("--float64", action="store_true")
+    r.add_argument("--untrained", action="store_true", help="the untrained default parameters, not the committed trained bundle")
     r.set_defaults(func=_cmd_run)
 
     q = sub.add_parser("reproduce", help="regenerate a paper's tables and figures (paper-a: CoVG-MPC; paper-b: IBVS-NMPC)")

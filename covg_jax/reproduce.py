@@ -29,7 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import controller as ctl, controllers, sim, sweep
+from . import controller as ctl
+from . import controllers, sim, sweep
 from .config import Config, replace, resolve_config
 from .scene import scene_from_config, target_offset
 
@@ -164,7 +165,7 @@ def simulation(out: Path, steps: int | None = None, methods=SIM_METHODS, dtype=j
 
     colours = {"covg_mpc": "tab:blue", "mpc_hc": "tab:orange", "ppc_ibvs": "tab:green", "ibvs": "tab:red"}
     fig, ax = plt.subplots(figsize=(7, 6))
-    cfg0, scene0 = trajs[methods[0]][0], trajs[methods[0]][1]
+    scene0 = trajs[methods[0]][1]
     plots.draw_obstacles(ax, scene0)
     for name, (cfg, scene, traj, n, _) in trajs.items():
         X = np.asarray(traj.states)[:n]
@@ -287,7 +288,7 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
         t0 = time.perf_counter()
         try:
             m = sim.run_batch(cfg, ctl.init_params(cfg, dtype), sc, keys, mesh=sim.scene_mesh(),
-                              progress=(lambda d, t: bar.update(d - bar.n)) if bar is not None else None)
+                              progress=(lambda d, t, b=bar: b.update(d - b.n)) if bar is not None else None)
         finally:
             if bar is not None:
                 bar.close()

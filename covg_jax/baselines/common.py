@@ -6,7 +6,9 @@ import jax.numpy as jnp
 from flax import struct
 from jax import Array
 
-from .. import allocation, controller as ctl, depth, kinematics as kin
+from .. import allocation, depth
+from .. import controller as ctl
+from .. import kinematics as kin
 from ..config import Config
 
 

@@ -32,7 +32,9 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .. import camera, controller as ctl, kinematics as kin, lidar, mpc, qp
+from .. import camera, lidar, mpc, qp
+from .. import controller as ctl
+from .. import kinematics as kin
 from ..config import Config
 from . import common
 

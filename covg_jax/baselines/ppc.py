@@ -37,7 +37,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import Array
 
-from .. import camera, controller as ctl, kinematics as kin
+from .. import camera
+from .. import controller as ctl
+from .. import kinematics as kin
 from ..config import Config
 from . import common
 from .ibvs import damped_pinv_solve
