@@ -49,7 +49,7 @@ experiment:
     - {name: fig6_known_z_0.0169, xi: 0.0169, z_model: known}
   mc_ratios: [0.5, 1.0, 1.5, 2.0]  # ours: xi / xi_bound
   mc_z_model: constant     # ours
-  mc_runs: 200             # ours: default keeps `covg reproduce paper-b` short; the issue's >= 1000 per level: reproduce(out, runs=1000)
+  mc_runs: 1000            # ours: >= 1000 disturbance sequences per level (about 11 min here; --runs N for fewer)
   mc_batch: 50             # ours: lax.map batch size over runs
   mc_start: desired        # ours: desired (test that E is kept) | initial (the printed features)
   mc_steps: 50             # ours: 2 s per Monte-Carlo run

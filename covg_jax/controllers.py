@@ -21,8 +21,8 @@ config overrides:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from .config import Config, ConfigError, replace
 

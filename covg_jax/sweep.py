@@ -20,7 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import controller as ctl, controllers, sim
+from . import controller as ctl
+from . import controllers, sim
 from .config import Config, ConfigError
 from .scene import Scene, point_gimbal, scene_from_config
 from .scene_sampler import sample_scenes
@@ -57,11 +58,11 @@ def summarize(cfg: Config, metrics: sim.EpisodeMetrics, seed: int, timings: dict
     steps = np.asarray(m.steps, float)
     n = int(valid.sum())
     tot_steps = max(float(steps[valid].sum()), 1.0)
-    rate = lambda a: float(np.asarray(a, float)[valid].mean()) if n else float("nan")  # noqa: E731
+    rate = lambda a: float(np.asarray(a, float)[valid].mean()) if n else float("nan")
     run_s = timings.get("run_s", float("nan"))
     return {
         "controller": cfg.controller.name,
-        "scenes": int(len(valid)),
+        "scenes": len(valid),
         "valid_scenes": n,
         "steps": int(cfg.sim.steps),
         "dt_s": cfg.sim.dt,

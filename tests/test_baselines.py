@@ -5,7 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import camera, controller as ctl, controllers, kinematics as kin, lidar, sim
+from covg_jax import camera, controllers, lidar, sim
+from covg_jax import controller as ctl
+from covg_jax import kinematics as kin
 from covg_jax.baselines import common, ibvs, mpc_hc, ppc
 from covg_jax.config import replace, resolve_config
 from covg_jax.scene import scene_from_config
