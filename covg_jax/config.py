@@ -508,6 +508,11 @@ def _build(cls: type, data: dict, path: str) -> Any:
     return obj
 
 
+# the loader's pieces, for other frozen-dataclass configs (paper B's, covg_jax/nmpc/config.py)
+rule_field = _f
+build_dataclass = _build
+
+
 def config_from_dict(data: dict) -> Config:
     """Build a validated :class:`Config` from a plain dict (as read from YAML)."""
     if not isinstance(data, dict):

@@ -1,4 +1,5 @@
-"""Paper B configuration: frozen dataclasses loaded from YAML with strict validation.
+"""Paper B configuration: frozen dataclasses loaded from YAML with strict validation (the loader of
+``covg_jax.config``: same field rules, same errors).
 
 `load_paper_b(path)` raises `covg_jax.config.ConfigError(path, value, reason)` naming the dotted
 field (``nmpc.horizon``) and the offending value for an unknown key, a missing value, a wrong type
@@ -7,19 +8,12 @@ or length, or an out-of-range number.  The YAML marks each value "paper" (printe
 """
 from __future__ import annotations
 
-import dataclasses
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import yaml
 
-from covg_jax.config import ConfigError
-
-
-def _f(default: Any = dataclasses.MISSING, **rules: Any) -> Any:
-    return field(default=default, metadata=rules)
+from covg_jax.config import ConfigError, build_dataclass, config_to_dict, rule_field as _f
 
 
 @dataclass(frozen=True)
@@ -30,10 +24,10 @@ class ModelConfig:
     lam: float = _f(gt=0.0)
     z_star: float = _f(gt=0.0)
     target_edge: float = _f(gt=0.0)
-    s_star: tuple = _f(length=8)
-    s_init: tuple = _f(length=8)
-    paper_initial_pose: tuple = _f(length=6)
-    depth_range: tuple = _f(length=2)
+    s_star: tuple[float, ...] = _f(length=8)
+    s_init: tuple[float, ...] = _f(length=8)
+    paper_initial_pose: tuple[float, ...] = _f(length=6)
+    depth_range: tuple[float, ...] = _f(length=2)
 
     def _check(self, path):
         lo, hi = self.depth_range
@@ -45,10 +39,10 @@ class ModelConfig:
 class LimitsConfig:
     """Input bounds (eq. B9) and the image box (eq. B8, B19)."""
 
-    T_max: tuple = _f(length=3)
-    w_max: tuple = _f(length=3)
-    u_box: tuple = _f(length=2)
-    v_box: tuple = _f(length=2)
+    T_max: tuple[float, ...] = _f(length=3)
+    w_max: tuple[float, ...] = _f(length=3)
+    u_box: tuple[float, ...] = _f(length=2)
+    v_box: tuple[float, ...] = _f(length=2)
 
     def _check(self, path):
         for name in ("T_max", "w_max"):
@@ -108,8 +102,8 @@ class ExperimentConfig:
     steps: int = _f(ge=2)
     stay_window: int = _f(ge=1)
     disturbance: str = _f(choices=("twist", "features"))
-    levels: tuple = _f()
-    mc_ratios: tuple = _f()
+    levels: tuple[LevelConfig, ...] = _f()
+    mc_ratios: tuple[float, ...] = _f()
     mc_z_model: str = _f(choices=("constant", "known"))
     mc_runs: int = _f(ge=1)
     mc_batch: int = _f(ge=1)
@@ -156,90 +150,10 @@ class PaperBConfig:
                     raise ConfigError(f"model.{name}[{i}]", x, f"outside the image box [{lo}, {hi}]")
 
 
-_SECTIONS = {
-    "model": ModelConfig,
-    "limits": LimitsConfig,
-    "nmpc": NMPCConfig,
-    "bound": BoundConfig,
-    "experiment": ExperimentConfig,
-}
-
-
-def _convert(tp, value, path, rules):
-    if value is None:
-        raise ConfigError(path, value, "missing value")
-    if tp is bool or tp == "bool":
-        if not isinstance(value, bool):
-            raise ConfigError(path, value, "expected true or false")
-        return value
-    if tp is int or tp == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(path, value, "expected an integer")
-        out = value
-    elif tp is float or tp == "float":
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(path, value, "expected a number")
-        out = float(value)
-        if not math.isfinite(out):
-            raise ConfigError(path, value, "must be finite")
-    elif tp is str or tp == "str":
-        if not isinstance(value, str):
-            raise ConfigError(path, value, "expected a string")
-        out = value
-    elif tp is tuple or tp == "tuple":
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(path, value, "expected a list")
-        out = tuple(value)
-        if "length" in rules and len(out) != rules["length"]:
-            raise ConfigError(path, value, f"expected a list of {rules['length']} numbers")
-        if path.endswith("levels"):
-            out = tuple(_build(LevelConfig, v, f"{path}[{i}]") for i, v in enumerate(out))
-        else:
-            for i, v in enumerate(out):
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise ConfigError(f"{path}[{i}]", v, "expected a finite number")
-            out = tuple(float(v) for v in out)
-        return out
-    else:  # pragma: no cover - programming error
-        raise TypeError(tp)
-    for key, ok, word in (
-        ("gt", lambda a, b: a > b, ">"),
-        ("ge", lambda a, b: a >= b, ">="),
-    ):
-        if key in rules and not ok(out, rules[key]):
-            raise ConfigError(path, value, f"must be {word} {rules[key]}")
-    if "choices" in rules and out not in rules["choices"]:
-        raise ConfigError(path, value, f"must be one of {', '.join(rules['choices'])}")
-    return out
-
-
-def _build(cls, data, path):
-    if not isinstance(data, dict):
-        raise ConfigError(path or "<root>", data, "expected a mapping")
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    for k in data:
-        if k not in names:
-            raise ConfigError(f"{path}.{k}" if path else k, data[k], f"unknown key; expected one of {', '.join(names)}")
-    kw = {}
-    for name, f in names.items():
-        p = f"{path}.{name}" if path else name
-        if name not in data:
-            if f.default is not dataclasses.MISSING:
-                kw[name] = f.default
-                continue
-            raise ConfigError(p, None, "missing value")
-        if cls is PaperBConfig:
-            kw[name] = _build(_SECTIONS[name], data[name], p)
-        else:
-            kw[name] = _convert(f.type, data[name], p, dict(f.metadata))
-    obj = cls(**kw)
-    if hasattr(obj, "_check"):
-        obj._check(path)
-    return obj
-
-
 def config_from_dict(data: dict) -> PaperBConfig:
-    return _build(PaperBConfig, data, "")
+    if not isinstance(data, dict):
+        raise ConfigError("<root>", data, "a paper B config must be a YAML mapping")
+    return build_dataclass(PaperBConfig, data, "")
 
 
 def default_config_path() -> Path:
@@ -263,15 +177,10 @@ def load_paper_b(name_or_path: str | Path | None = None) -> PaperBConfig:
 
 def replace(cfg: PaperBConfig, **dotted) -> PaperBConfig:
     """Copy of cfg with ``section.field=value`` overrides (re-validated through the loader)."""
-    d = dataclasses.asdict(cfg)
-    d["experiment"]["levels"] = [dataclasses.asdict(l) if not isinstance(l, dict) else l for l in cfg.experiment.levels]
+    d = config_to_dict(cfg)
     for k, v in dotted.items():
         sec, _, name = k.partition(".")
         if sec not in d or name not in d[sec]:
             raise ConfigError(k, v, "unknown field")
         d[sec][name] = v
-    for sec in d.values():
-        for k, v in list(sec.items()):
-            if isinstance(v, tuple):
-                sec[k] = list(v)
     return config_from_dict(d)
