@@ -45,6 +45,21 @@ def init_state(cfg: Config, params, obs: ctl.Observation | None = None, dtype=jn
     )
 
 
+def models(cfg: Config, dtype):
+    """(intrinsics, mount geometry, input limits) of the config, in ``dtype``."""
+    from .. import camera
+
+    return (camera.Intrinsics.from_config(cfg.camera, dtype), kin.Geometry.from_config(cfg.robot, dtype),
+            kin.Limits.from_config(cfg.robot, dtype))
+
+
+def actuate(cfg: Config, bstate: BaselineState, u_cmd: Array, limits: kin.Limits, ok=True) -> Array:
+    """The applied input: ``u_cmd`` (zero where not ``ok`` or not finite), saturated to the rate and
+    box limits around the last input (eq. 2)."""
+    u_cmd = jnp.where(ok & jnp.all(jnp.isfinite(u_cmd)), u_cmd, jnp.zeros_like(u_cmd))
+    return kin.saturate_input(u_cmd, bstate.u_last, limits, cfg.sim.dt)
+
+
 @struct.dataclass
 class Sanitised:
     s: Array

@@ -40,7 +40,7 @@ def ibvs_twist(x: Array, y: Array, Z: Array, e: Array, gain: float, damping: flo
     return -gain * damped_pinv_solve(L, e, damping)
 
 
-def depth_for_law(cfg: Config, est_Z: Array, Z_star: Array | None, mode: str, z_const: float) -> Array:
+def depth_for_law(est_Z: Array, Z_star: Array | None, mode: str, z_const: float) -> Array:
     if mode == "estimated":
         return est_Z
     if mode == "desired" and Z_star is not None:
@@ -57,21 +57,17 @@ def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation
     del params
     c = cfg.controller.ibvs
     dtype = obs.s.dtype
-    K = camera.Intrinsics.from_config(cfg.camera, dtype)
-    geom = kin.Geometry.from_config(cfg.robot, dtype)
-    limits = kin.Limits.from_config(cfg.robot, dtype)
+    K, geom, limits = common.models(cfg, dtype)
     san = common.sanitise(bstate, obs)
     est = common.update_depth(cfg, K, geom, bstate, san)
-    Z = depth_for_law(cfg, est.Z, Z_star, c.depth, c.z_const)
+    Z = depth_for_law(est.Z, Z_star, c.depth, c.z_const)
     x, y = camera.normalized(K, san.s)
     xs, ys = camera.normalized(K, s_star)
     e = jnp.stack([x - xs, y - ys], axis=1).reshape(-1)
     wts = jnp.repeat(san.visible.astype(dtype), 2)
     v_c = ibvs_twist(x, y, Z, e, c.gain, c.damping, wts)
     J = kin.camera_jacobian(san.x, geom)
-    u_cmd = damped_pinv_solve(J, v_c, c.base_damping)
-    u_cmd = jnp.where(san.any_visible & jnp.all(jnp.isfinite(u_cmd)), u_cmd, jnp.zeros(4, dtype))
-    u = kin.saturate_input(u_cmd, bstate.u_last, limits, cfg.sim.dt)
+    u = common.actuate(cfg, bstate, damped_pinv_solve(J, v_c, c.base_damping), limits, san.any_visible)
     fb = ~san.any_visible | ~san.state_ok
     info = common.info(cfg, dtype, fallback=fb, flags=common.flags(san, False, fb), depth=est.Z,
                        stage_cost=jnp.sum((san.s - s_star) ** 2) / cfg.controller.pixel_scale**2)

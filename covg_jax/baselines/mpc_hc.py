@@ -32,9 +32,9 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .. import camera, lidar, mpc, qp
 from .. import controller as ctl
 from .. import kinematics as kin
+from .. import lidar, mpc, qp
 from ..config import Config
 from . import common
 
@@ -68,6 +68,13 @@ def predicted_positions(state: Array, U: Array, dt: float, limits: kin.Limits) -
         return x1, x1[:2]
 
     return jax.lax.scan(roll, state, U)[1]
+
+
+def clearance_violation(state, U, obstacles, mask, r_f, dt, limits) -> Array:
+    """max_{i, j on} (r_f - ||p_i(U) - o_j||): the largest violation of the nonlinear rows (m)."""
+    p = predicted_positions(state, U, dt, limits)
+    dist = jnp.linalg.norm(p[:, None, :] - obstacles[None], axis=-1)
+    return jnp.max(jnp.where(mask[None], r_f - dist, -jnp.inf))
 
 
 def clearance_rows(state, U, obstacles, mask, r_f, dt, limits, n_total):
@@ -114,9 +121,7 @@ def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation
     dt = cfg.sim.dt
     Hh = c.horizon
     dtype = obs.s.dtype
-    K = camera.Intrinsics.from_config(cfg.camera, dtype)
-    geom = kin.Geometry.from_config(cfg.robot, dtype)
-    limits = kin.Limits.from_config(cfg.robot, dtype)
+    K, geom, limits = common.models(cfg, dtype)
     san = common.sanitise(bstate, obs)
     est = common.update_depth(cfg, K, geom, bstate, san)
     x, s, visible = san.x, san.s, san.visible
@@ -150,13 +155,11 @@ def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation
     init_c = (U0, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((), dtype))
     (U, status, iters, _), oks = jax.lax.scan(sqp_iter, init_c, None, length=h.sqp_iters)
     qp_failed = ~oks[-1]
-    _, _, nl_viol = clearance_rows(x, U, obstacles, mask, r_f, dt, limits, n)
+    nl_viol = clearance_violation(x, U, obstacles, mask, r_f, dt, limits)
     A0 = kin.feature_jacobian(K, x, geom, s, est.Z)
     fb_u = jnp.where(bstate.plan_ok, U0[0], common.stop_and_track(cfg, K, A0, s, s_star, visible, san.any_visible))
     fallback = qp_failed | ~san.state_ok | ~san.any_visible
-    u_cmd = jnp.where(fallback, fb_u, U[0])
-    u_cmd = jnp.where(jnp.all(jnp.isfinite(u_cmd)), u_cmd, jnp.zeros(4, dtype))
-    u = kin.saturate_input(u_cmd, bstate.u_last, limits, dt)
+    u = common.actuate(cfg, bstate, jnp.where(fallback, fb_u, U[0]), limits)
     e = (s - s_star) / c.pixel_scale
     info = common.info(
         cfg, dtype, qp_status=status, qp_iterations=iters, qp_violation=jnp.maximum(nl_viol, 0.0).astype(dtype),

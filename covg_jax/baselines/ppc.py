@@ -37,7 +37,6 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import Array
 
-from .. import camera
 from .. import controller as ctl
 from .. import kinematics as kin
 from ..config import Config
@@ -84,9 +83,7 @@ def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation
     del params
     c = cfg.controller.ppc
     dtype = obs.s.dtype
-    K = camera.Intrinsics.from_config(cfg.camera, dtype)
-    geom = kin.Geometry.from_config(cfg.robot, dtype)
-    limits = kin.Limits.from_config(cfg.robot, dtype)
+    K, geom, limits = common.models(cfg, dtype)
     san = common.sanitise(bstate, obs)
     t = bstate.step.astype(dtype) * cfg.sim.dt
     rho = funnel(t, c.rho_inf, c.decay)
@@ -104,9 +101,7 @@ def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation
     _, deps0 = transformed_error(jnp.zeros_like(e), rho, M_lo, M_up, c.clip)
     s_dot_n = ppc_rate(eps, deps * scale, deps0 * scale, c.gain)
     A_n = wts[:, None] * A / scale[:, None]
-    u_cmd = damped_pinv_solve(A_n, wts * s_dot_n, c.damping)
-    u_cmd = jnp.where(san.any_visible & jnp.all(jnp.isfinite(u_cmd)), u_cmd, jnp.zeros(4, dtype))
-    u = kin.saturate_input(u_cmd, bstate.u_last, limits, cfg.sim.dt)
+    u = common.actuate(cfg, bstate, damped_pinv_solve(A_n, wts * s_dot_n, c.damping), limits, san.any_visible)
     fb = ~san.any_visible | ~san.state_ok
     inside = jnp.all((e > -M_lo * rho) & (e < M_up * rho))
     info = common.info(cfg, dtype, fallback=fb, flags=common.flags(san, False, fb), kappa=rho,
