@@ -39,6 +39,7 @@ import numpy as np
 
 from . import __version__, adp, controller as ctl, lidar as lidar_mod
 from .config import Config, config_from_dict, config_to_dict
+from .fsutil import swap_into_place
 
 FORMAT_VERSION = 1
 PARAM_NAMES = ("rbf.centres", "rbf.log_widths", "rbf.weights", "rbf.bias", "critic.L_risk", "critic.L_safe")
@@ -190,13 +191,7 @@ def write_bundle(path: str | Path, cfg: Config, params: ctl.ControllerParams, dt
             man["functions"][d] = {"file": fname, "dtype": d, "sha256": _sha(blob), "signature": sig,
                                    "calling": "f(*param_leaves, *state_leaves, *obs_leaves, s_star, Z_star) -> (u, *state_leaves, kappa, td_delta, qp_status, flags)"}
         (tmp / "manifest.json").write_text(json.dumps(man, indent=1) + "\n")
-        if path.exists():
-            old = path.parent / f".{path.name}.old-{os.getpid()}"
-            path.rename(old)
-            tmp.rename(path)
-            shutil.rmtree(old)
-        else:
-            tmp.rename(path)
+        swap_into_place(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

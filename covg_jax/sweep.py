@@ -23,6 +23,7 @@ import numpy as np
 from . import controller as ctl
 from . import controllers, sim
 from .config import Config, ConfigError
+from .fsutil import swap_into_place
 from .scene import Scene, point_gimbal, scene_from_config
 from .scene_sampler import sample_scenes
 
@@ -183,13 +184,7 @@ def run_sweep(
             plots.sweep_figures(cfg, sub, trajs, metrics, partial, shared_obstacles=fixed)
         summary["wall_s"] = time.perf_counter() - t_start
         (partial / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{os.getpid()}"
-            out.rename(old)
-            partial.rename(out)
-            shutil.rmtree(old)
-        else:
-            partial.rename(out)
+        swap_into_place(partial, out)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
