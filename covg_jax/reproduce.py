@@ -118,11 +118,10 @@ def _time_to_region(cfg: Config, scene, traj) -> float:
     n = int(np.sum(np.asarray(traj.active))) + 1
     X = np.asarray(traj.states)[:n]
     t = cfg.sim.dt * np.arange(n)
-    goal = np.stack([np.asarray(scene.desired_state[:2] + target_offset(scene, jnp.asarray(tt, X.dtype))[:2]) for tt in t[:: max(n // 200, 1)]])
-    idx = np.arange(n)[:: max(n // 200, 1)]
-    d = np.linalg.norm(X[idx, :2] - goal, axis=1)
-    hit = np.nonzero(d <= cfg.sim.goal_radius)[0]
-    return float(t[idx[hit[0]]]) if len(hit) else float("inf")
+    offsets = jax.vmap(lambda tt: target_offset(scene, tt))(jnp.asarray(t, X.dtype))
+    goal = np.asarray(scene.desired_state[:2] + offsets[:, :2])
+    hit = np.nonzero(np.linalg.norm(X[:, :2] - goal, axis=1) <= cfg.sim.goal_radius)[0]
+    return float(t[hit[0]]) if len(hit) else float("inf")
 
 
 def simulation(out: Path, steps: int | None = None, methods=SIM_METHODS, dtype=jnp.float32) -> dict:
