@@ -25,6 +25,8 @@ the function, its file hash.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -37,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import __version__, adp, controller as ctl, lidar as lidar_mod
+from . import __version__, adp, controller as ctl, guard, lidar as lidar_mod
 from .config import Config, config_from_dict, config_to_dict
 from .fsutil import swap_into_place
 
@@ -377,24 +379,39 @@ def ranges_from_points(cfg: Config, points, dtype=np.float64) -> np.ndarray:
 
 
 class OnlineController:
-    """Stateful CoVG-MPC for a robot loop: ``reset()``, then ``step(...) -> u`` once per sample.
+    """Stateful, guarded CoVG-MPC for a robot loop: ``reset()``, then ``step(...) -> u`` per sample.
 
-    The TD rule (eq. 47) keeps adapting the critic online inside every step (``critic`` shows the
-    current ``P_risk, P_safe``). Two interchangeable paths run the same computation:
-    ``use_function=False`` jits ``controller.step`` with the bundle's parameters;
-    ``use_function=True`` calls the bundle's serialized ``jax.export`` function instead (no
-    library code needed for the step itself; its dtype is the bundle's).
+    ``step`` never fails open (``covg_jax.guard``, docs/online.md): whatever the observation (NaN
+    pixels, a mask, features off the image, an empty, invalid or saturated scan, an obstacle
+    inside r_f, repeated / backwards / jumping timestamps, gimbal angles at or past their stops)
+    it returns a finite ``u`` inside the box and rate limits around the last applied input, and
+    sets ``status`` (:class:`covg_jax.guard.Status`: ok, degraded or safe_stop, with reasons).
+    Only ``ok`` samples feed the TD rule (eq. 47), which keeps adapting the critic online
+    (``critic`` shows the current ``P_risk, P_safe``). Wrong argument *structure* raises
+    :class:`covg_jax.guard.ObservationError` (a ``ValueError``) naming the argument.
+
+    Two interchangeable paths run the same core computation: ``use_function=False`` jits
+    ``controller.step`` with the bundle's parameters; ``use_function=True`` calls the bundle's
+    serialized ``jax.export`` function instead (its dtype is the bundle's).
     """
 
     def __init__(self, cfg: Config, params: ctl.ControllerParams, manifest: dict | None = None, dtype=jnp.float64,
-                 exported=None, s_star=None, Z_star=None, max_gap_steps: float = 5.0):
+                 exported=None, s_star=None, Z_star=None, max_gap_steps: float | None = None,
+                 guard_settings: guard.GuardSettings | None = None):
         self.cfg = cfg
         self.manifest = manifest or {}
         self.dtype = jnp.dtype(dtype)
         self.np_dtype = np.dtype(self.dtype.name)
         self.params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, self.dtype), params)
         self.exported = exported
-        self.max_gap = max_gap_steps * cfg.sim.dt
+        g = guard_settings or guard.GuardSettings()
+        if max_gap_steps is not None:
+            g = dataclasses.replace(g, max_gap_steps=float(max_gap_steps))
+        self.guard = g
+        self.max_gap = g.max_gap_steps * cfg.sim.dt
+        self._beam_angles = np.asarray(lidar_mod.beam_angles(cfg.lidar, np.float64), np.float64)
+        a = cfg.controller.adp
+        self._learns = bool(a.enabled and a.alpha_td > 0)
         if s_star is None or Z_star is None:
             from .scene import scene_from_config
 
@@ -405,6 +422,7 @@ class OnlineController:
         self.Z_star = jnp.asarray(Z_star, self.dtype)
         cfg_ = cfg
         self._init = jax.jit(lambda p, o: ctl.init_state(cfg_, p, o, self.dtype))
+        self._azimuth = jax.jit(functools.partial(_target_azimuth, cfg_))
         if exported is None:
             def step(p, c, o, ss, zs):  # the same outputs as the serialized function
                 u, c1, info = ctl.step(cfg_, p, c, o, ss, zs)
@@ -450,8 +468,17 @@ class OnlineController:
         self.state = None
         self.last_time = None
         self.last_info = None
+        self.status = guard.Status(guard.OK, ())
         self.steps = 0
         self.gaps = 0
+        self.reason_counts: dict[str, int] = {}
+        self.u_applied = np.zeros(4)
+        self._last_gimbal = np.zeros(2)
+        self._last_pose = np.zeros(3)
+        self._search_target: tuple[float, float] | None = None
+        self._last_seen: float | None = None
+        self._first_time: float | None = None
+        self._clock_stalls = 0
 
     @property
     def critic(self) -> tuple[np.ndarray, np.ndarray]:
@@ -459,50 +486,132 @@ class OnlineController:
         c = self.params.critic if self.state is None else self.state.critic
         return np.asarray(adp.p_risk(c)), np.asarray(adp.p_safe(c))
 
-    def observation(self, pixels, gimbal, base_pose=(0.0, 0.0, 0.0), lidar_ranges=None, lidar_points=None, visible=None) -> ctl.Observation:
-        """Build an ``Observation``: ``pixels`` (8,) or (4, 2) [u, v] (NaN = not seen); ``gimbal``
-        [pan psi, tilt phi] (rad); ``base_pose`` [x, y, theta] odometry; the lidar as
-        ``lidar_ranges`` (B,) on the configured beams or ``lidar_points`` (P, 2) in the lidar frame."""
+    def _observation(self, clean: guard.CleanObservation) -> ctl.Observation:
         dt = self.np_dtype
-        s = np.asarray(pixels, dt).reshape(-1)
-        if s.shape[0] != 8:
-            raise ValueError(f"pixels: expected 8 values (4 points x [u, v]), got shape {np.shape(pixels)}")
-        g = np.asarray(gimbal, dt).reshape(-1)
-        if g.shape[0] != 2:
-            raise ValueError(f"gimbal: expected [pan, tilt], got shape {np.shape(gimbal)}")
-        bp = np.asarray(base_pose, dt).reshape(-1)
-        if bp.shape[0] != 3:
-            raise ValueError(f"base_pose: expected [x, y, theta], got shape {np.shape(base_pose)}")
-        if (lidar_ranges is None) == (lidar_points is None):
-            raise ValueError("lidar: give exactly one of lidar_ranges (per beam) or lidar_points (P, 2)")
-        ranges = lidar_ranges if lidar_ranges is not None else ranges_from_points(self.cfg, lidar_points, dt)
-        scan = scan_from_ranges(self.cfg, ranges, dt)
-        vis = np.all(np.isfinite(s.reshape(4, 2)), axis=1) if visible is None else np.asarray(visible, bool).reshape(4)
-        return ctl.Observation(s=jnp.asarray(s), visible=jnp.asarray(vis), lidar=jax.tree_util.tree_map(jnp.asarray, scan),
-                               state=jnp.asarray(np.concatenate([bp, g])))
+        scan = scan_from_ranges(self.cfg, clean.ranges, dt)
+        state = np.concatenate([clean.base_pose, clean.gimbal]).astype(dt)
+        return ctl.Observation(s=jnp.asarray(clean.s.astype(dt)), visible=jnp.asarray(clean.visible),
+                               lidar=jax.tree_util.tree_map(jnp.asarray, scan), state=jnp.asarray(state))
+
+    def _finish(self, u: np.ndarray, reasons: list, flags: int, learned: bool, detail: dict) -> np.ndarray:
+        reasons = list(dict.fromkeys(reasons))
+        for r in reasons:
+            self.reason_counts[r] = self.reason_counts.get(r, 0) + 1
+        self.status = guard.Status(guard.level_of(reasons), tuple(reasons), flags, learned, detail)
+        self.u_applied = u
+        self.steps += 1
+        return u.copy()
 
     def step(self, pixels, gimbal, timestamp: float, base_pose=(0.0, 0.0, 0.0), lidar_ranges=None, lidar_points=None,
              visible=None) -> np.ndarray:
-        """One control step at ``timestamp`` (s): returns ``u = [v, omega, psi_dot, phi_dot]``.
+        """One guarded control step at ``timestamp`` (s): returns ``u = [v, omega, psi_dot, phi_dot]``
+        (float64, always finite and inside the limits); ``status`` says what happened.
 
-        Timestamps must increase. A gap longer than ``max_gap_steps * sim.dt`` drops the previous
-        transition (no TD or depth update across it; counted in ``gaps``)."""
-        obs = self.observation(pixels, gimbal, base_pose, lidar_ranges, lidar_points, visible)
-        return self.step_observation(obs, timestamp)
-
-    def step_observation(self, obs: ctl.Observation, timestamp: float) -> np.ndarray:
-        t = float(timestamp)
+        ``pixels`` (8,) or (4, 2) [u, v] (NaN, or ``None`` for no detection = not seen);
+        ``visible`` an optional (4,) mask; ``gimbal`` [pan psi, tilt phi] (rad) encoders;
+        ``base_pose`` [x, y, theta] odometry; the lidar as ``lidar_ranges`` (B,) on the configured
+        beams (REP 117: +inf no return, -inf too close, NaN invalid) or ``lidar_points`` (P, 2) in
+        the lidar frame; neither means no scan (``lidar_missing``, the base stops)."""
+        g, cfg = self.guard, self.cfg
+        if lidar_ranges is not None and lidar_points is not None:
+            raise guard.ObservationError("lidar: give one of lidar_ranges (per beam) or lidar_points (P, 2), not both")
+        if lidar_points is not None:
+            pts = guard._floats(lidar_points, "lidar_points", None)
+            if pts.shape[0] % 2:
+                raise guard.ObservationError(f"lidar_points: expected (P, 2) coordinates, got shape {np.shape(lidar_points)}")
+            lidar_ranges = ranges_from_points(cfg, pts.reshape(-1, 2), np.float64)
+            lidar_ranges = np.where(lidar_ranges >= cfg.lidar.max_range, np.inf, lidar_ranges)
+        clean = guard.check_observation(cfg, g, pixels, gimbal, base_pose, lidar_ranges, visible,
+                                        self._last_gimbal, self._last_pose, self._beam_angles)
+        reasons, detail = list(clean.reasons), clean.detail
+        try:
+            t = float(timestamp)
+        except (TypeError, ValueError):
+            raise guard.ObservationError(f"timestamp: expected a number of seconds, got {timestamp!r}") from None
+        # --- time: skip a sample that brings no new time, re-anchor after a backwards jump
+        skip = drop_transition = False
         if not np.isfinite(t):
-            raise ValueError(f"timestamp: must be finite (got {timestamp!r})")
-        if self.last_time is not None and t <= self.last_time:
-            raise ValueError(f"timestamp: must increase (got {t}, previous {self.last_time})")
+            reasons.append("timestamp_nonfinite")
+            skip = True
+        elif self.last_time is not None:
+            if t == self.last_time:
+                reasons.append("timestamp_repeated")
+                skip = True
+            elif t < self.last_time:
+                reasons.append("timestamp_backwards")
+                drop_transition = True
+                self._last_seen = None if self._last_seen is None else t  # the lost timer restarts on the new clock
+                self._first_time = t
+            elif t - self.last_time > self.max_gap:
+                reasons.append("timestamp_gap")
+                drop_transition = True
+                self.gaps += 1
+        if skip:
+            self._clock_stalls += 1
+            if self._clock_stalls > g.max_clock_stalls:
+                reasons.append("clock_stalled")
+            u = guard.shape_command(cfg, g, self.u_applied, reasons, detail, clean.gimbal, clean.base_pose, self._search_target)
+            return self._finish(guard.limit_input(u, self.u_applied, cfg), reasons, 0, False, detail)
+        self._clock_stalls = 0
+        if self._first_time is None:
+            self._first_time = t
+        seen = "target_lost" not in reasons
+        if not seen:
+            since = t - (self._last_seen if self._last_seen is not None else self._first_time)
+            detail["lost_for_s"] = since
+            if since > g.lost_timeout_s:
+                reasons.append("target_lost_timeout")
+        if "gimbal_nonfinite" not in reasons:
+            self._last_gimbal = clean.gimbal
+        if "odometry_nonfinite" not in reasons:
+            self._last_pose = clean.base_pose
+        # --- the core step; only a clean sample is learned from
+        sample_ok = not reasons
+        obs = self._observation(clean)
         if self.state is None:
             self.state = self._init(self.params, obs)
-        elif t - self.last_time > self.max_gap:
-            self.gaps += 1
+        elif drop_transition or not sample_ok:
             self.state = self.state.replace(has_prev=jnp.asarray(False))
-        u, self.state, info = self._step(self.params, self.state, obs, self.s_star, self.Z_star)
+        learned = bool(self._learns and bool(self.state.has_prev))
+        prev_critic = self.state.critic
+        u_core, new_state, info = self._step(self.params, self.state, obs, self.s_star, self.Z_star)
         self.last_info = info
+        flags = int(info["flags"])
+        if flags & ctl.FLAG_QP_FAILED:
+            reasons.append("qp_fallback")
+        u_core = np.asarray(u_core, np.float64)
+        if not np.all(np.isfinite(u_core)):
+            reasons.append("controller_output_nonfinite")
+        if learned and not guard.critic_ok(np.asarray(new_state.critic.L_risk), np.asarray(new_state.critic.L_safe), g):
+            new_state = new_state.replace(critic=prev_critic)
+            reasons.append("td_rejected")
+            learned = False
+        if seen:
+            self._search_target = (float(self._azimuth(obs.state, obs.s, obs.visible)), float(clean.gimbal[1]))
+            self._last_seen = t
+        # --- the mode the reasons imply, then the hard limits around the applied input
+        u_cmd = guard.shape_command(cfg, g, u_core, reasons, detail, clean.gimbal, clean.base_pose, self._search_target)
+        u = guard.limit_input(u_cmd, self.u_applied, cfg)
+        overridden = bool(np.any(np.abs(u - np.where(np.isfinite(u_core), u_core, np.inf)) > 1e-6 * (1.0 + np.abs(u))))
+        if overridden:
+            new_state = new_state.replace(u_last=jnp.asarray(u, self.dtype), plan_ok=jnp.asarray(False))
+        if reasons or overridden:  # the transition out of this sample is not learned from either
+            new_state = new_state.replace(has_prev=jnp.asarray(False))
+        self.state = new_state
         self.last_time = t
-        self.steps += 1
-        return np.asarray(u)
+        return self._finish(u, reasons, flags, learned, detail)
+
+
+def _target_azimuth(cfg: Config, x, s, visible):
+    """World azimuth of the camera ray through the centroid of the visible features (eq. 35)."""
+    from . import camera, kinematics as kin, vicg
+
+    dtype = s.dtype
+    K = camera.Intrinsics.from_config(cfg.camera, dtype)
+    geom = kin.Geometry.from_config(cfg.robot, dtype)
+    wRc = kin.camera_pose(x, geom)[:3, :3]
+    s = jnp.where(jnp.isfinite(s), s, 0.0)
+    xn, yn = camera.normalized(K, s)
+    w = visible.astype(dtype)
+    n = jnp.maximum(jnp.sum(w), 1.0)
+    return vicg.target_azimuth(wRc, jnp.stack([jnp.sum(xn * w) / n, jnp.sum(yn * w) / n]))

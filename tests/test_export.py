@@ -173,8 +173,10 @@ def test_bundle_reproduces_training_side_inputs(tmp_path_factory, use_function):
     x = np.asarray(traj.states[0])
     u0 = oc.step(np.asarray(obs.s), x[3:], timestamp=0.0, base_pose=x[:3], lidar_ranges=np.asarray(obs.lidar.ranges))
     np.testing.assert_allclose(u0, np.asarray(traj.u[0]), atol=1e-6)
-    with pytest.raises(ValueError, match="timestamp: must increase"):
-        oc.step(np.asarray(obs.s), x[3:], timestamp=0.0, base_pose=x[:3], lidar_ranges=np.asarray(obs.lidar.ranges))
+    # a repeated timestamp is skipped: the applied input is held (covg_jax.guard)
+    u_rep = oc.step(np.asarray(obs.s), x[3:], timestamp=0.0, base_pose=x[:3], lidar_ranges=np.asarray(obs.lidar.ranges))
+    np.testing.assert_array_equal(u_rep, u0)
+    assert oc.status.level == "degraded" and oc.status.reasons == ("timestamp_repeated",)
 
 
 def test_wrong_function_hash_is_refused(tmp_path_factory):
