@@ -561,6 +561,12 @@ class OnlineController:
             detail["lost_for_s"] = since
             if since > g.lost_timeout_s:
                 reasons.append("target_lost_timeout")
+        if self.last_time is not None and "odometry_nonfinite" not in reasons:
+            reach = g.max_odometry_jump_m + cfg.robot.v_max * abs(t - self.last_time)
+            jump = float(np.hypot(*(clean.base_pose[:2] - self._last_pose[:2])))
+            if not jump <= reach:
+                reasons.append("odometry_jump")
+                detail["odometry_jump_m"] = jump
         if "gimbal_nonfinite" not in reasons:
             self._last_gimbal = clean.gimbal
         if "odometry_nonfinite" not in reasons:

@@ -53,6 +53,7 @@ REASONS: dict[str, tuple[str, str]] = {
     "gimbal_beyond_limit": (DEGRADED, "an encoder beyond its stop: clamped to the limit, no rate further out"),
     "gimbal_at_limit": (DEGRADED, "a gimbal axis at its stop: no rate further out"),
     "odometry_nonfinite": (SAFE_STOP, "NaN/inf base pose: base brakes; the last good pose is used"),
+    "odometry_jump": (DEGRADED, "the base pose moved farther than guard.max_odometry_jump_m plus v_max times the elapsed time: used, not learned from"),
     "timestamp_nonfinite": (DEGRADED, "NaN/inf timestamp: the sample is skipped, the last applied input is held"),
     "timestamp_repeated": (DEGRADED, "the same timestamp again: the sample is skipped, the last applied input is held"),
     "clock_stalled": (SAFE_STOP, "more than guard.max_clock_stalls samples without a new timestamp: the base brakes, gimbal holds"),
@@ -88,6 +89,7 @@ class GuardSettings:
     max_invalid_beam_fraction: float = 0.25
     turn_rate: float = 0.4  # rad/s, in-place turn away from an intrusion in front
     limit_tol: float = 1e-3  # rad: an axis this close to its stop is "at its limit"
+    max_odometry_jump_m: float = 0.5  # pose jumps beyond this (plus v_max * elapsed) are flagged
     log_eig_span_max: float = 12.0 + 1e-6  # critic: largest eig(L) - smallest (adp.TDSettings bound)
 
     def __post_init__(self):

@@ -338,3 +338,99 @@ def test_guard_settings_validation():
         guard.GuardSettings(min_features=5)
     with pytest.raises(ValueError, match="guard.blind_speed"):
         guard.GuardSettings(blind_speed=-1.0)
+
+
+def test_odometry_jump_is_flagged_and_not_learned(rig):
+    d = Driver(rig)
+    bp = d.clean["base_pose"].copy()
+    bp[0] += 5.0
+    d.step(base_pose=bp)
+    assert_status(d.oc, "degraded", "odometry_jump")
+    assert not d.oc.status.learned and d.oc.status.detail["odometry_jump_m"] > 4.9
+
+
+# --------------------------------------------------------------------------------------------
+# Fuzzing: random sequences of clean and corrupted samples (hypothesis profile from conftest)
+# --------------------------------------------------------------------------------------------
+
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+_any = st.floats(allow_nan=True, allow_infinity=True)
+_B = CFG.lidar.num_beams
+
+
+def _vec(n):
+    return st.lists(_any, min_size=n, max_size=n).map(np.asarray)
+
+
+@st.composite
+def corrupted_sample(draw, clean):
+    """(observation kwargs, timestamp increment) with each field clean or corrupted."""
+    obs = dict(clean)
+    px = draw(st.sampled_from(["clean", "noise", "random", "none", "partial"]))
+    if px == "noise":
+        obs["pixels"] = clean["pixels"] + draw(st.floats(-50, 50))
+    elif px == "random":
+        obs["pixels"] = draw(_vec(8))
+    elif px == "none":
+        obs["pixels"] = None
+    elif px == "partial":
+        p = clean["pixels"].copy()
+        p[draw(st.integers(0, 7))] = draw(st.sampled_from([np.nan, np.inf, -np.inf, -10.0, 1e9]))
+        obs["pixels"] = p
+    if draw(st.booleans()):
+        obs["visible"] = np.asarray(draw(st.lists(st.booleans(), min_size=4, max_size=4)))
+    gm = draw(st.sampled_from(["clean", "random", "limit"]))
+    if gm == "random":
+        obs["gimbal"] = draw(_vec(2))
+    elif gm == "limit":
+        obs["gimbal"] = np.array([R.pan_max, R.tilt_min]) + draw(st.floats(-0.5, 0.5))
+    if draw(st.integers(0, 4)) == 0:
+        obs["base_pose"] = draw(_vec(3))
+    sc = draw(st.sampled_from(["clean", "empty", "length", "inf", "nan", "random", "close", "none"]))
+    if sc == "empty":
+        obs["lidar_ranges"] = np.array([])
+    elif sc == "length":
+        obs["lidar_ranges"] = np.ones(draw(st.integers(1, 2 * _B)))
+    elif sc in ("inf", "nan"):
+        obs["lidar_ranges"] = np.full(_B, np.inf if sc == "inf" else np.nan)
+    elif sc == "random":
+        obs["lidar_ranges"] = draw(st.lists(_any, min_size=_B, max_size=_B).map(np.asarray))
+    elif sc == "close":
+        r = clean["lidar_ranges"].copy()
+        r[draw(st.integers(0, _B - 1))] = draw(st.sampled_from([0.0, 0.1, -np.inf]))
+        obs["lidar_ranges"] = r
+    elif sc == "none":
+        obs["lidar_ranges"] = None
+    dt = draw(st.sampled_from([CFG.sim.dt, CFG.sim.dt, 0.0, -1.0, 3.0, np.nan, np.inf]))
+    return obs, dt
+
+
+@settings(suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large], deadline=None)
+@given(data=st.data())
+def test_fuzz_online_step_never_fails_open(rig, data):
+    """Any sequence of clean/corrupted samples: only finite, limited inputs; a consistent status;
+    the critic stays finite, SPD and inside its condition bound, and unchanged on non-ok samples."""
+    oc, clean = rig
+    oc.reset()
+    n = data.draw(st.integers(1, 12), label="steps")
+    t, prev = 0.0, np.zeros(4)
+    for _ in range(n):
+        obs, dt = data.draw(corrupted_sample(clean))
+        t = t + dt if np.isfinite(t) else 0.0
+        before = None if oc.state is None else _critic(oc)
+        u = oc.step(timestamp=t, **obs)
+        assert u.shape == (4,) and np.all(np.isfinite(u))
+        assert np.all(u >= U_MIN - 1e-12) and np.all(u <= U_MAX + 1e-12)
+        assert np.all(np.abs(u - prev) <= DU + 1e-9)
+        prev = u
+        stt = oc.status
+        assert stt.level in (guard.OK, guard.DEGRADED, guard.SAFE_STOP)
+        assert set(stt.reasons) <= set(guard.REASONS) and guard.level_of(stt.reasons) == stt.level
+        if oc.state is not None:
+            L = _critic(oc)
+            assert guard.critic_ok(L[0], L[1], oc.guard)
+            if before is not None and not stt.learned:
+                assert _same(before, L)
+        if not np.isfinite(t):
+            t = 0.0
