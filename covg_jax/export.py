@@ -409,7 +409,7 @@ class OnlineController:
             g = dataclasses.replace(g, max_gap_steps=float(max_gap_steps))
         self.guard = g
         self.max_gap = g.max_gap_steps * cfg.sim.dt
-        self._beam_angles = np.asarray(lidar_mod.beam_angles(cfg.lidar, np.float64), np.float64)
+        self._beam_angles = np.asarray(lidar_mod.beam_angles(cfg.lidar, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32), np.float64)
         a = cfg.controller.adp
         self._learns = bool(a.enabled and a.alpha_td > 0)
         if s_star is None or Z_star is None:
@@ -470,6 +470,7 @@ class OnlineController:
         self.last_info = None
         self.status = guard.Status(guard.OK, ())
         self.steps = 0
+        self.learned_steps = 0  # samples whose transition fed the TD update
         self.gaps = 0
         self.reason_counts: dict[str, int] = {}
         self.u_applied = np.zeros(4)
@@ -500,6 +501,7 @@ class OnlineController:
         self.status = guard.Status(guard.level_of(reasons), tuple(reasons), flags, learned, detail)
         self.u_applied = u
         self.steps += 1
+        self.learned_steps += int(learned)
         return u.copy()
 
     def step(self, pixels, gimbal, timestamp: float, base_pose=(0.0, 0.0, 0.0), lidar_ranges=None, lidar_points=None,
