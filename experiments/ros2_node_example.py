@@ -38,10 +38,14 @@ from covg_jax.export import OnlineController  # noqa: E402
 
 
 class LoopCore:
-    """Latest-sample buffers + one ``OnlineController.step`` per tick (middleware independent)."""
+    """Latest-sample buffers + one guarded ``OnlineController.step`` per tick (middleware
+    independent). Every tick publishes a command: a missing or stale input is passed to the
+    guard as missing (features older than ``max_feature_age`` -> ``target_lost``; no scan ->
+    ``lidar_missing``; no encoders/odometry -> NaN -> safe stop), never skipped."""
 
-    def __init__(self, controller: OnlineController):
+    def __init__(self, controller: OnlineController, max_feature_age: float | None = None):
         self.ctl = controller
+        self.max_feature_age = max_feature_age if max_feature_age is not None else 3 * controller.cfg.sim.dt
         self.pixels = None
         self.stamp = None
         self.ranges = None
@@ -60,14 +64,17 @@ class LoopCore:
     def on_odom(self, x: float, y: float, theta: float):
         self.pose = np.asarray([x, y, theta], float)
 
-    def tick(self):
-        """Returns ``u = [v, omega, psi_dot, phi_dot]``, or ``None`` while an input is missing or
-        no new features arrived since the last tick."""
-        if any(v is None for v in (self.pixels, self.ranges, self.gimbal, self.pose)):
-            return None
-        if self.ctl.last_time is not None and self.stamp <= self.ctl.last_time:
-            return None
-        return self.ctl.step(self.pixels, self.gimbal, timestamp=self.stamp, base_pose=self.pose, lidar_ranges=self.ranges)
+    def tick(self, now: float):
+        """Returns ``(u, status)``: ``u = [v, omega, psi_dot, phi_dot]`` for the clock time ``now`` (s)."""
+        fresh = self.stamp is not None and 0.0 <= now - self.stamp <= self.max_feature_age
+        u = self.ctl.step(
+            self.pixels if fresh else None,
+            self.gimbal if self.gimbal is not None else (np.nan, np.nan),
+            timestamp=now,
+            base_pose=self.pose if self.pose is not None else (np.nan, np.nan, np.nan),
+            lidar_ranges=self.ranges,
+        )
+        return u, self.ctl.status
 
 
 def quaternion_yaw(q) -> float:
@@ -109,9 +116,9 @@ def run_ros(bundle: str) -> int:  # pragma: no cover - needs ROS 2
             core.on_odom(p.position.x, p.position.y, quaternion_yaw(p.orientation))
 
         def tick(self):
-            u = core.tick()
-            if u is None:
-                return
+            u, status = core.tick(self.get_clock().now().nanoseconds * 1e-9)
+            if not status.ok:
+                self.get_logger().warn(f"covg: {status}", throttle_duration_sec=1.0)
             t = Twist()
             t.linear.x, t.angular.z = float(u[0]), float(u[1])
             self.cmd.publish(t)
@@ -142,6 +149,7 @@ def dry_run(bundle: str, steps: int) -> int:
     sense = jax.jit(lambda x, t: sim.sense(cfg, scene, x, t, jax.random.PRNGKey(0))[0])
     plant = jax.jit(lambda x, u: sim.plant_step(cfg, x, u))
     lat = []
+    levels = {}
     for k in range(steps):
         t = k * cfg.sim.dt
         obs = sense(x, jnp.asarray(t, jnp.float32))
@@ -152,12 +160,14 @@ def dry_run(bundle: str, steps: int) -> int:
         core.on_joints(xs[3], xs[4])
         core.on_odom(*xs[:3])
         t0 = time.perf_counter()
-        u = core.tick()
+        u, status = core.tick(t)
         lat.append(time.perf_counter() - t0)
+        if not status.ok:
+            levels[status.level] = levels.get(status.level, 0) + 1
         x = plant(x, jnp.asarray(u, jnp.float32))
     err = float(np.sqrt(np.mean((np.asarray(sense(x, jnp.asarray(steps * cfg.sim.dt, jnp.float32)).s) - np.asarray(scene.s_star)) ** 2)))
     print(f"dry run: {steps} ticks, final pose {np.round(np.asarray(x), 3).tolist()}, RMS feature error {err:.1f} px, "
-          f"median tick {1e3 * np.median(lat[5:]):.2f} ms")
+          f"median tick {1e3 * np.median(lat[5:]):.2f} ms, non-ok ticks {levels or 0}")
     return 0
 
 
