@@ -434,3 +434,9 @@ def test_fuzz_online_step_never_fails_open(rig, data):
                 assert _same(before, L)
         if not np.isfinite(t):
             t = 0.0
+
+
+def test_every_reason_is_documented():
+    text = open("docs/online.md").read()
+    for r, (level, _) in guard.REASONS.items():
+        assert f"| `{r}` | {level} |" in text, r
