@@ -26,7 +26,6 @@ the function, its file hash.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import os
@@ -201,22 +200,50 @@ def write_bundle(path: str | Path, cfg: Config, params: ctl.ControllerParams, dt
 
 
 def read_manifest(path: str | Path) -> dict:
+    """The parsed ``manifest.json`` of a bundle, its format version and field types checked
+    (:class:`BundleError` names the field: a loader may index every field it checks here)."""
     path = Path(path)
     mp = path / "manifest.json"
     if not mp.exists():
         raise BundleError(f"{path}: not a bundle (manifest.json missing)")
+    if not mp.is_file():
+        raise BundleError(f"{mp}: not a regular file")
     try:
-        man = json.loads(mp.read_text())
-    except json.JSONDecodeError as exc:
+        man = json.loads(mp.read_bytes().decode("utf-8"))
+    except OSError as exc:
+        raise BundleError(f"{mp}: cannot be read ({exc.strerror})") from exc
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise BundleError(f"{mp}: manifest is not valid JSON ({exc})") from exc
+    except RecursionError as exc:
+        raise BundleError(f"{mp}: manifest is not valid JSON (nested too deeply)") from exc
     if not isinstance(man, dict):
         raise BundleError(f"{mp}: manifest must be a JSON object")
     v = man.get("format_version")
-    if v != FORMAT_VERSION:
+    if v != FORMAT_VERSION or type(v) is not int:  # true == 1 and 1.0 == 1 in Python, not format versions
         raise BundleError(f"{path}: format_version {v!r} is not supported (this library reads format version {FORMAT_VERSION})")
     for k in ("config", "arrays", "content_sha256"):
         if k not in man:
             raise BundleError(f"{mp}: manifest field {k!r} missing")
+    for k, tp, what in (("config", dict, "an object"), ("arrays", dict, "an object"), ("content_sha256", str, "a string")):
+        if not isinstance(man[k], tp):
+            raise BundleError(f"{mp}: manifest field {k!r} must be {what} (got {type(man[k]).__name__})")
+    for n, m in man["arrays"].items():
+        if n not in PARAM_NAMES:
+            raise BundleError(f"{mp}: manifest lists an unknown array {n!r} (expected {list(PARAM_NAMES)})")
+        if not (isinstance(m, dict) and isinstance(m.get("shape"), list) and isinstance(m.get("dtype"), str)
+                and all(type(x) is int and x >= 0 for x in m["shape"])):
+            raise BundleError(f"{mp}: manifest field arrays[{n!r}] must be {{\"shape\": [ints >= 0], \"dtype\": \"...\"}} (got {str(m)[:80]})")
+    if man.get("dtype", "float64") not in ("float64", "float32"):
+        raise BundleError(f"{mp}: manifest field 'dtype' must be 'float64' or 'float32' (got {str(man['dtype'])[:40]})")
+    fns = man.get("functions")
+    if fns is not None and not isinstance(fns, dict):
+        raise BundleError(f"{mp}: manifest field 'functions' must be an object (got {type(fns).__name__})")
+    for d, fn in (fns or {}).items():
+        ok = isinstance(fn, dict) and all(isinstance(fn.get(k), str) for k in ("file", "sha256", "dtype"))
+        if not ok or fn["dtype"] not in ("float64", "float32"):
+            raise BundleError(f"{mp}: manifest field functions[{d!r}] must name its file, sha256 and dtype (float64 or float32) (got {str(fn)[:80]})")
+        if fn["file"] in ("", ".", "..") or "/" in fn["file"] or "\\" in fn["file"] or "\0" in fn["file"]:
+            raise BundleError(f"{mp}: manifest field functions[{d!r}].file must be a file name inside the bundle (got {fn['file'][:80]!r})")
     return man
 
 
@@ -236,7 +263,15 @@ def load_bundle(path: str | Path, dtype=jnp.float64) -> tuple[dict, Config, ctl.
             arrays = {k: np.asarray(z[k]) for k in z.files}
     except Exception as exc:  # noqa: BLE001
         raise BundleError(f"{npz}: cannot be read as a plain npz ({type(exc).__name__}: {exc})") from exc
-    exp_shapes = expected_shapes(cfg)
+    centres = arrays.get("rbf.centres")
+    if centres is not None and centres.shape[:1] != (cfg.controller.adp.num_centres,):
+        # before expected_shapes: it builds arrays of the config's size (a manifest must not make it huge)
+        raise BundleError(f"{path}: array 'rbf.centres' has shape {centres.shape}, the config implies "
+                          f"{cfg.controller.adp.num_centres} centres (controller.adp.num_centres)")
+    try:
+        exp_shapes = expected_shapes(cfg)
+    except ValueError as exc:  # a config the parameter layout does not accept
+        raise BundleError(f"{path}: manifest config implies no parameter layout: {exc}") from exc
     for n in PARAM_NAMES:
         if n not in man["arrays"]:
             raise BundleError(f"{path}: manifest lists no array {n!r}")
@@ -249,6 +284,8 @@ def load_bundle(path: str | Path, dtype=jnp.float64) -> tuple[dict, Config, ctl.
             raise BundleError(f"{path}: array {n!r} has shape {a.shape}, the config implies {exp_shapes[n]}")
         if str(a.dtype) != m["dtype"]:
             raise BundleError(f"{path}: array {n!r} has dtype {a.dtype}, the manifest says {m['dtype']}")
+        if a.dtype != np.float64:  # the format holds float64 (isfinite would raise on strings; complex would be cut)
+            raise BundleError(f"{path}: array {n!r} has dtype {a.dtype}; bundle arrays are float64")
         if not np.all(np.isfinite(a)):
             raise BundleError(f"{path}: array {n!r} has non-finite values")
     extra = sorted(set(arrays) - set(PARAM_NAMES))
@@ -266,21 +303,37 @@ def load_function(path: str | Path, man: dict | None = None, dtype: str | None =
     path = Path(path)
     man = read_manifest(path) if man is None else man
     fns = man.get("functions") or {}
+    if not isinstance(fns, dict):
+        raise BundleError(f"{path}: manifest field 'functions' must be an object (got {type(fns).__name__})")
     if not fns:
         raise BundleError(f"{path}: the bundle has no serialized function (exported with --no-function)")
     dtype = dtype or man.get("dtype")
-    fn = fns.get(dtype)
+    fn = fns.get(dtype) if isinstance(dtype, str) else None
     if fn is None:
         raise BundleError(f"{path}: no serialized function for dtype {dtype} (the bundle has {sorted(fns)})")
+    if not (isinstance(fn, dict) and all(isinstance(fn.get(k), str) for k in ("file", "sha256", "dtype"))) or "/" in fn["file"]:
+        raise BundleError(f"{path}: manifest field functions[{dtype!r}] must name a file inside the bundle, its sha256 and dtype")
     fp = path / fn["file"]
     if not fp.exists():
         raise BundleError(f"{path}: serialized function file {fn['file']!r} missing")
-    blob = fp.read_bytes()
+    try:
+        blob = fp.read_bytes()
+    except OSError as exc:  # a folder in its place, unreadable
+        raise BundleError(f"{path}: serialized function file {fn['file']!r} cannot be read ({exc.strerror})") from exc
     if _sha(blob) != fn["sha256"]:
         raise BundleError(f"{path}: serialized function {fn['file']!r} hash mismatch")
     if fn["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
-    return jax.export.deserialize(bytearray(blob))
+    try:
+        exp = jax.export.deserialize(bytearray(blob))
+    except Exception as exc:  # noqa: BLE001 - a blob whose hash matches but that is no jax.export function
+        raise BundleError(f"{path}: serialized function {fn['file']!r} cannot be deserialized ({type(exc).__name__}: {str(exc)[:200]})") from exc
+    sig = fn.get("signature")
+    if isinstance(sig, dict) and "inputs" in sig:
+        got = [[list(a.shape), str(a.dtype)] for a in exp.in_avals]
+        if got != sig["inputs"]:
+            raise BundleError(f"{path}: serialized function {fn['file']!r} takes inputs {got[:2]}..., the manifest signature says {str(sig['inputs'])[:80]}")
+    return exp
 
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path, dtype: str = "float64", with_function: bool = True) -> Path:
@@ -422,7 +475,6 @@ class OnlineController:
         self.Z_star = jnp.asarray(Z_star, self.dtype)
         cfg_ = cfg
         self._init = jax.jit(lambda p, o: ctl.init_state(cfg_, p, o, self.dtype))
-        self._azimuth = jax.jit(functools.partial(_target_azimuth, cfg_))
         if exported is None:
             def step(p, c, o, ss, zs):  # the same outputs as the serialized function
                 u, c1, info = ctl.step(cfg_, p, c, o, ss, zs)
@@ -488,11 +540,11 @@ class OnlineController:
         return np.asarray(adp.p_risk(c)), np.asarray(adp.p_safe(c))
 
     def _observation(self, clean: guard.CleanObservation) -> ctl.Observation:
+        """The core step's observation; numpy leaves (the jitted call transfers them at once)."""
         dt = self.np_dtype
         scan = scan_from_ranges(self.cfg, clean.ranges, dt)
         state = np.concatenate([clean.base_pose, clean.gimbal]).astype(dt)
-        return ctl.Observation(s=jnp.asarray(clean.s.astype(dt)), visible=jnp.asarray(clean.visible),
-                               lidar=jax.tree_util.tree_map(jnp.asarray, scan), state=jnp.asarray(state))
+        return ctl.Observation(s=clean.s.astype(dt), visible=clean.visible, lidar=scan, state=state)
 
     def _finish(self, u: np.ndarray, reasons: list, flags: int, learned: bool, detail: dict) -> np.ndarray:
         reasons = list(dict.fromkeys(reasons))
@@ -595,7 +647,8 @@ class OnlineController:
             reasons.append("td_rejected")
             learned = False
         if seen:
-            self._search_target = (float(self._azimuth(obs.state, obs.s, obs.visible)), float(clean.gimbal[1]))
+            pose = np.concatenate([clean.base_pose, clean.gimbal])
+            self._search_target = (guard.target_azimuth(cfg, pose, clean.s, clean.visible), float(clean.gimbal[1]))
             self._last_seen = t
         # --- the mode the reasons imply, then the hard limits around the applied input
         u_cmd = guard.shape_command(cfg, g, u_core, reasons, detail, clean.gimbal, clean.base_pose, self._search_target)
@@ -609,17 +662,3 @@ class OnlineController:
         self.last_time = t
         return self._finish(u, reasons, flags, learned, detail)
 
-
-def _target_azimuth(cfg: Config, x, s, visible):
-    """World azimuth of the camera ray through the centroid of the visible features (eq. 35)."""
-    from . import camera, kinematics as kin, vicg
-
-    dtype = s.dtype
-    K = camera.Intrinsics.from_config(cfg.camera, dtype)
-    geom = kin.Geometry.from_config(cfg.robot, dtype)
-    wRc = kin.camera_pose(x, geom)[:3, :3]
-    s = jnp.where(jnp.isfinite(s), s, 0.0)
-    xn, yn = camera.normalized(K, s)
-    w = visible.astype(dtype)
-    n = jnp.maximum(jnp.sum(w), 1.0)
-    return vicg.target_azimuth(wRc, jnp.stack([jnp.sum(xn * w) / n, jnp.sum(yn * w) / n]))

@@ -318,6 +318,24 @@ def shape_command(cfg: Config, g: GuardSettings, u_ctrl, reasons, detail, gimbal
     return u
 
 
+def target_azimuth(cfg: Config, state: np.ndarray, s: np.ndarray, visible: np.ndarray) -> float:
+    """World azimuth of the camera ray through the centroid of the visible features (eq. 35):
+    numpy twin of ``vicg.target_azimuth`` on ``kinematics.camera_pose`` (``wRc = Rz(theta + psi)
+    Ry(phi) R_opt``; the offsets do not change a direction)."""
+    from .kinematics import R_OPT
+
+    C = cfg.camera
+    uv = np.asarray(s, np.float64).reshape(4, 2)[np.asarray(visible, bool)]
+    xn = float(np.mean((uv[:, 0] - C.cx) / C.fx))
+    yn = float(np.mean((uv[:, 1] - C.cy) / C.fy))
+    a, phi = float(state[2] + state[3]), float(state[4])
+    ca, sa, cp, sp = math.cos(a), math.sin(a), math.cos(phi), math.sin(phi)
+    Rz = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])
+    Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    ray = Rz @ Ry @ np.asarray(R_OPT, np.float64) @ np.array([xn, yn, 1.0])
+    return math.atan2(ray[1], ray[0])
+
+
 def critic_ok(L_risk: np.ndarray, L_safe: np.ndarray, g: GuardSettings) -> bool:
     """Both log-critics finite, symmetric, and with eigenvalue spread <= ``log_eig_span_max``
     (so ``P = expm(L)`` is SPD with condition number <= exp(span))."""

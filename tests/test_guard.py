@@ -440,3 +440,22 @@ def test_every_reason_is_documented():
     text = open("docs/online.md").read()
     for r, (level, _) in guard.REASONS.items():
         assert f"| `{r}` | {level} |" in text, r
+
+
+def test_search_azimuth_matches_the_camera_model():
+    """guard.target_azimuth (numpy) equals vicg.target_azimuth on kinematics.camera_pose (eq. 35)."""
+    from covg_jax import camera, kinematics as kin, vicg
+
+    rng = np.random.default_rng(0)
+    K = camera.Intrinsics.from_config(CFG.camera, jnp.float64)
+    geom = kin.Geometry.from_config(CFG.robot, jnp.float64)
+    for _ in range(20):
+        x = rng.uniform([-5, -5, -4, -2.5, -1.1], [5, 5, 4, 2.5, 0.7])
+        s = rng.uniform(0, [CFG.camera.width, CFG.camera.height] * 4)
+        vis = rng.random(4) < 0.7
+        vis[rng.integers(4)] = True
+        xn, yn = camera.normalized(K, jnp.asarray(s))
+        w = jnp.asarray(vis, jnp.float64)
+        c = jnp.stack([jnp.sum(xn * w), jnp.sum(yn * w)]) / jnp.sum(w)
+        ref = float(vicg.target_azimuth(kin.camera_pose(jnp.asarray(x), geom)[:3, :3], c))
+        assert abs(guard.wrap(guard.target_azimuth(CFG, x, s, vis) - ref)) < 1e-9
