@@ -263,15 +263,6 @@ def load_bundle(path: str | Path, dtype=jnp.float64) -> tuple[dict, Config, ctl.
             arrays = {k: np.asarray(z[k]) for k in z.files}
     except Exception as exc:  # noqa: BLE001
         raise BundleError(f"{npz}: cannot be read as a plain npz ({type(exc).__name__}: {exc})") from exc
-    centres = arrays.get("rbf.centres")
-    if centres is not None and centres.shape[:1] != (cfg.controller.adp.num_centres,):
-        # before expected_shapes: it builds arrays of the config's size (a manifest must not make it huge)
-        raise BundleError(f"{path}: array 'rbf.centres' has shape {centres.shape}, the config implies "
-                          f"{cfg.controller.adp.num_centres} centres (controller.adp.num_centres)")
-    try:
-        exp_shapes = expected_shapes(cfg)
-    except ValueError as exc:  # a config the parameter layout does not accept
-        raise BundleError(f"{path}: manifest config implies no parameter layout: {exc}") from exc
     for n in PARAM_NAMES:
         if n not in man["arrays"]:
             raise BundleError(f"{path}: manifest lists no array {n!r}")
@@ -280,14 +271,23 @@ def load_bundle(path: str | Path, dtype=jnp.float64) -> tuple[dict, Config, ctl.
         a, m = arrays[n], man["arrays"][n]
         if list(a.shape) != list(m["shape"]):
             raise BundleError(f"{path}: array {n!r} has shape {a.shape}, the manifest says {tuple(m['shape'])}")
-        if tuple(a.shape) != exp_shapes[n]:
-            raise BundleError(f"{path}: array {n!r} has shape {a.shape}, the config implies {exp_shapes[n]}")
         if str(a.dtype) != m["dtype"]:
             raise BundleError(f"{path}: array {n!r} has dtype {a.dtype}, the manifest says {m['dtype']}")
         if a.dtype != np.float64:  # the format holds float64 (isfinite would raise on strings; complex would be cut)
             raise BundleError(f"{path}: array {n!r} has dtype {a.dtype}; bundle arrays are float64")
         if not np.all(np.isfinite(a)):
             raise BundleError(f"{path}: array {n!r} has non-finite values")
+    n_c = cfg.controller.adp.num_centres
+    if arrays["rbf.centres"].shape[:1] != (n_c,):
+        # before expected_shapes: it builds arrays of the config's size (a manifest must not make it huge)
+        raise BundleError(f"{path}: array 'rbf.centres' has shape {arrays['rbf.centres'].shape}, the config implies {n_c} centres (controller.adp.num_centres)")
+    try:
+        exp_shapes = expected_shapes(cfg)
+    except ValueError as exc:  # a config the parameter layout does not accept
+        raise BundleError(f"{path}: manifest config implies no parameter layout: {exc}") from exc
+    for n in PARAM_NAMES:
+        if tuple(arrays[n].shape) != exp_shapes[n]:
+            raise BundleError(f"{path}: array {n!r} has shape {arrays[n].shape}, the config implies {exp_shapes[n]}")
     extra = sorted(set(arrays) - set(PARAM_NAMES))
     if extra:
         raise BundleError(f"{path}: unexpected arrays {extra} in params.npz")

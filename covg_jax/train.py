@@ -709,6 +709,7 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
         rows = _load_history(out, stage, start) if start else []
         if start >= n_updates:
             params = state["params"]
+            _write_curves(out, stage, rows)  # a kill after the last checkpoint may have left the CSV behind
             summary["stages"][stage] = {"updates": start, "resumed_complete": True}
             ck.close()
             continue
@@ -746,8 +747,10 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
                     row.update({f"val_{k}": v for k, v in last_val.items()})
                 rows.append(row)
                 if (i + 1) % tc.checkpoint_every == 0 or i + 1 == n_updates:
-                    ck.save(i + 1, state, extra={"stage": stage})
+                    # the history first: a run killed after the checkpoint must find that
+                    # checkpoint's rows (a resume keeps the rows up to its step and drops later ones)
                     _save_history(out, stage, rows)
+                    ck.save(i + 1, state, extra={"stage": stage})
                     _write_curves(out, stage, rows)
                 if bar is not None:
                     post = {"loss": f"{m['loss']:.3g}"}
