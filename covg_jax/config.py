@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import reprlib
 import types
 import typing
 from dataclasses import dataclass, field
@@ -37,7 +38,27 @@ class ConfigError(ValueError):
         self.path = path
         self.value = value
         self.reason = reason
-        super().__init__(f"{path}: {reason} (got {value!r})")
+        super().__init__(f"{path}: {reason} (got {_short_repr(value)})")
+
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxtuple, _REPR.maxdict, _REPR.maxstring, _REPR.maxother = 4, 12, 12, 8, 80, 80
+
+
+def _short_repr(value: Any) -> str:
+    """``repr(value)``, abbreviated when it is long or too deeply nested to print (a fuzzed value
+    must not turn an error report into a RecursionError or a megabyte message)."""
+    try:
+        r = repr(value)
+        if len(r) <= 400:
+            return r
+    except (RecursionError, ValueError):  # ValueError: an int of more than 4300 digits
+        pass
+    try:
+        r = _REPR.repr(value)
+    except (RecursionError, ValueError):
+        return f"<{type(value).__name__}>"
+    return r if len(r) <= 400 else r[:380] + " ...(truncated)"
 
 
 def _f(default: Any = dataclasses.MISSING, **rules: Any) -> Any:
@@ -298,6 +319,11 @@ class ADPConfig:
     obstacle_scale: float = _f(1.0, gt=0.0)  # m_obs = clip(d_min / obstacle_scale, 0, 1)
     enabled: bool = True  # False: fixed terminal matrix (the "without ADP" ablation)
 
+    def _check(self, path: str) -> None:
+        g = round(self.num_centres ** 0.25)  # adp.default_rbf_params: a g^4 grid over the 4 risk inputs
+        if g < 2 or g**4 != self.num_centres:
+            raise ConfigError(f"{path}.num_centres", self.num_centres, "must be g**4 with g >= 2 (16, 81, 256, ...)")
+
 
 @dataclass(frozen=True)
 class QPConfig:
@@ -450,13 +476,19 @@ def _convert(tp: Any, value: Any, path: str, rules: dict) -> Any:
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(path, value, "expected an integer")
+        if not -(2**63) <= value < 2**63:  # every integer setting ends up in a numpy / JAX int
+            raise ConfigError(path, value, "integer out of the 64-bit range")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(path, value, "expected a number")
+        try:
+            value = float(value)
+        except OverflowError:  # an int beyond the float range: float(10**400)
+            raise ConfigError(path, value, "expected a finite number") from None
         if not math.isfinite(value):
             raise ConfigError(path, value, "expected a finite number")
-        return float(value)
+        return value
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(path, value, "expected a string")
@@ -484,13 +516,20 @@ def _check_rules(value: Any, path: str, rules: dict) -> None:
                 raise ConfigError(where, x, f"must be {words}{rules[key]}")
 
 
+def _key_name(key: Any) -> str:
+    """A mapping key as it appears in an error path: plain names as they are, others quoted
+    (``''``, ``'a b'``, ``'x.y'``), so the path names the entry even for an empty or dotted key."""
+    s = str(key)
+    return s if s and all(c.isalnum() or c in "_-" for c in s) else repr(key)
+
+
 def _build(cls: type, data: dict, path: str) -> Any:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     prefix = f"{path}." if path else ""
     for key in data:
         if key not in fields:
-            raise ConfigError(f"{prefix}{key}", data[key], f"unknown key; expected one of {sorted(fields)}")
+            raise ConfigError(f"{prefix}{_key_name(key)}", data[key], f"unknown key; expected one of {sorted(fields)}")
     kwargs = {}
     for name, f in fields.items():
         fpath = f"{prefix}{name}"
@@ -524,14 +563,26 @@ def load_config(path: str | Path) -> Config:
     """Load and validate a YAML config file. Raises :class:`ConfigError` on any problem."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError("<file>", str(path), f"cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError("<file>", str(path), f"not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+    return config_from_dict(parse_yaml(text, str(path)))
+
+
+def parse_yaml(text: str, where: str = "<text>") -> Any:
+    """``yaml.safe_load(text)``, raising :class:`ConfigError` for anything it cannot load: syntax
+    errors, and also what PyYAML raises outside ``YAMLError`` (``ValueError`` for ``2020-13-45``
+    or ``!!int abc``, ``AttributeError`` for ``!!timestamp x``, ``RecursionError`` for deep nesting)."""
     try:
-        data = yaml.safe_load(text)
+        return yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ConfigError("<file>", str(path), f"invalid YAML: {exc}") from None
-    return config_from_dict(data)
+        raise ConfigError("<file>", where, f"invalid YAML: {exc}") from None
+    except RecursionError:
+        raise ConfigError("<file>", where, "invalid YAML: nested too deeply") from None
+    except (ValueError, TypeError, AttributeError, OverflowError) as exc:
+        raise ConfigError("<file>", where, f"invalid YAML value: {type(exc).__name__}: {exc}") from None
 
 
 def config_to_dict(cfg: Any) -> Any:
@@ -553,7 +604,7 @@ def replace(cfg: Config, **dotted: Any) -> Config:
             if not isinstance(node, dict) or p not in node:
                 raise ConfigError(key, value, "unknown key")
             node = node[p]
-        if parts[-1] not in node:
+        if not isinstance(node, dict) or parts[-1] not in node:  # "camera.fx.x": fx is no section
             raise ConfigError(key, value, "unknown key")
         node[parts[-1]] = value
     return config_from_dict(data)
