@@ -600,12 +600,13 @@ def replace(cfg: Config, **dotted: Any) -> Config:
     for key, value in dotted.items():
         node = data
         parts = key.split(".")
+        where = key or repr(key)  # an empty key still gets a path that names it
         for p in parts[:-1]:
             if not isinstance(node, dict) or p not in node:
-                raise ConfigError(key, value, "unknown key")
+                raise ConfigError(where, value, "unknown key")
             node = node[p]
         if not isinstance(node, dict) or parts[-1] not in node:  # "camera.fx.x": fx is no section
-            raise ConfigError(key, value, "unknown key")
+            raise ConfigError(where, value, "unknown key")
         node[parts[-1]] = value
     return config_from_dict(data)
 

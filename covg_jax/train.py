@@ -52,13 +52,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import yaml
 from flax import struct
 from jax import Array
 
 from . import adp, controller as ctl, sim
 from .checkpoint import Checkpointer, CheckpointError
-from .config import Config, ConfigError, config_to_dict, replace as cfg_replace, resolve_config
+from .config import Config, ConfigError, _key_name, config_to_dict, parse_yaml, replace as cfg_replace, resolve_config
 from .scene import Scene
 from .sweep import make_scenes
 
@@ -135,6 +134,9 @@ class TrainConfig:
         for n in ("critic_lr", "rbf_lr", "rbf_shape_lr", "grad_clip"):
             if not getattr(self, n) > 0:
                 bad(n, "must be > 0")
+        for n in ("critic_lr", "rbf_lr", "rbf_shape_lr"):
+            if not math.isfinite(getattr(self, n)):
+                bad(n, "must be finite")
         if not 0 < self.target_tau <= 1:
             bad("target_tau", "must be in (0, 1]")
         for n in ("w_track", "w_clearance", "w_fov", "w_effort", "clearance_margin"):
@@ -157,7 +159,7 @@ def train_config_from_dict(data: Any) -> TrainConfig:
     kw = {}
     for k, v in data.items():
         if k not in fields:
-            raise ConfigError(f"train.{k}", v, f"unknown key; known: {sorted(fields)}")
+            raise ConfigError(f"train.{_key_name(k)}", v, f"unknown key; known: {sorted(fields)}")
         default = fields[k].default
         if isinstance(default, bool):
             if not isinstance(v, bool):
@@ -165,10 +167,15 @@ def train_config_from_dict(data: Any) -> TrainConfig:
         elif isinstance(default, int):
             if isinstance(v, bool) or not isinstance(v, int):
                 raise ConfigError(f"train.{k}", v, "must be an integer")
+            if not -(2**63) <= v < 2**63:  # seeds become PRNG keys, counts array sizes
+                raise ConfigError(f"train.{k}", v, "integer out of the 64-bit range")
         elif isinstance(default, float):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise ConfigError(f"train.{k}", v, "must be a number")
-            v = float(v)
+            try:
+                v = float(v)
+            except OverflowError:  # float(10**400)
+                raise ConfigError(f"train.{k}", v, "must be a finite number") from None
         elif isinstance(default, str) and not isinstance(v, str):
             raise ConfigError(f"train.{k}", v, "must be a string")
         kw[k] = v
@@ -184,15 +191,19 @@ def load_train_config(path: str | Path) -> tuple[Config, TrainConfig, dict]:
     if not p.exists():
         raise ConfigError("CONFIG", str(path), "training config file not found")
     try:
-        raw = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError("CONFIG", str(path), f"not valid YAML: {exc}") from exc
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError("CONFIG", str(path), f"cannot be read as UTF-8 text: {exc}") from None
+    try:
+        raw = parse_yaml(text, str(path))
+    except ConfigError as exc:
+        raise ConfigError("CONFIG", str(path), f"not valid YAML: {exc.reason}") from None
     if not isinstance(raw, dict):
         raise ConfigError("CONFIG", str(path), "must be a mapping with base / overrides / train")
     unknown = set(raw) - {"base", "overrides", "train"}
     if unknown:
-        k = sorted(unknown)[0]
-        raise ConfigError(k, raw[k], "unknown key in a training config; known: ['base', 'overrides', 'train']")
+        k = sorted(unknown, key=repr)[0]  # keys may be of mixed types (None, 1, "x")
+        raise ConfigError(_key_name(k), raw[k], "unknown key in a training config; known: ['base', 'overrides', 'train']")
     base = raw.get("base", "paper_sim")
     if not isinstance(base, str):
         raise ConfigError("base", base, "must be a config name or path")
@@ -201,6 +212,9 @@ def load_train_config(path: str | Path) -> tuple[Config, TrainConfig, dict]:
     ov = raw.get("overrides") or {}
     if not isinstance(ov, dict):
         raise ConfigError("overrides", ov, "must be a mapping of dotted keys to values")
+    for k in ov:
+        if not isinstance(k, str):
+            raise ConfigError(f"overrides.{k!r}", ov[k], "an override key is a dotted config path (a string)")
     if ov:
         cfg = cfg_replace(cfg, **ov)
     tc = train_config_from_dict(raw.get("train"))

@@ -225,7 +225,7 @@ def mutate_manifest_field(data, d: Path) -> tuple[bool, bool]:
         else:
             m["arrays"][n][sub] = data.draw(JSON_VALUES, label=sub)
     elif field == "content_sha256":
-        h = m["content_sha256"]
+        h = m["content_sha256"] if isinstance(m["content_sha256"], str) and m["content_sha256"] else "0" * 64  # a 2nd mutation
         m["content_sha256"] = data.draw(st.one_of(JSON_VALUES, st.just(h[:-1] + ("0" if h[-1] != "0" else "1")), st.just(h.upper()), st.just(h[:32])), label="hash")
     elif field == "config":
         m["config"] = data.draw(JSON_VALUES, label="config")

@@ -28,7 +28,7 @@ import pytest
 import yaml
 from hypothesis import example, given, strategies as st
 
-from covg_jax import config as C
+from covg_jax import config as C, train
 from covg_jax.config import Config, ConfigError, config_from_dict, config_to_dict, load_config, replace, resolve_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -129,10 +129,15 @@ def outcome(fn, *args, **kw):
 # Strategies
 # --------------------------------------------------------------------------------------------
 
-NASTY_NUMBERS = st.sampled_from([
-    float("nan"), float("inf"), float("-inf"), 1e308, -1e308, 1e-320, -0.0, 0, -1, -1.0, 10**400, -(10**400), 2**63,
-    -(2**63) - 1, 2**62, 1e16, 0.5, 3, 0.0,
-])
+def _huge(e: int) -> int:
+    return 10**e if e > 0 else -(10 ** -e)
+
+
+NASTY_NUMBERS = st.one_of(
+    st.sampled_from([float("nan"), float("inf"), float("-inf"), 1e308, -1e308, 1e-320, -0.0, 0, -1, -1.0, 2**63,
+                     -(2**63) - 1, 2**62, 1e16, 0.5, 3, 0.0]),
+    st.sampled_from([400, -400, 309, 30]).map(_huge),  # ints beyond float / 64-bit range (mapped: short reprs in reports)
+)
 SCALARS = st.one_of(
     st.none(), st.booleans(), st.integers(), st.floats(), NASTY_NUMBERS, st.text(max_size=8),
     st.sampled_from(["0.5", "1e3", "nan", ".inf", "", "true", "current", "circle", "box", "polygon", "ipm", "map", "vmap", "fori"]),
@@ -399,9 +404,75 @@ def test_resolve_config_names(name):
     outcome(resolve_config, name)
 
 
+# the training-config loader (covg_jax/train.py: base / overrides / train) builds on the same loader
+TRAIN_TINY = yaml.safe_load((ROOT / "configs" / "train_tiny.yaml").read_text())
+TRAIN_TINY["base"] = str(ROOT / "configs" / "paper_sim.yaml")
+
+
+def train_outcome(path):
+    try:
+        cfg, tc, raw = train.load_train_config(path)
+    except ConfigError as exc:
+        assert isinstance(exc.path, str) and exc.path and str(exc).startswith(exc.path + ":"), exc
+        assert len(str(exc)) < 3000
+        return exc
+    check_valid(cfg)
+    tc.check()
+    assert _finite_everywhere(dataclasses.asdict(tc))
+    assert train.train_config_from_dict(dataclasses.asdict(tc)) == tc
+    return cfg, tc
+
+
+@given(data=st.data(), n=st.integers(1, 2))
+def test_mutated_training_configs(data, n):
+    doc = copy.deepcopy(TRAIN_TINY)
+    touched = []
+    for _ in range(n):
+        touched += mutate(data, doc)
+    p = TMP / "train.yaml"
+    p.write_text(yaml.safe_dump(doc, allow_unicode=True))
+    res = train_outcome(p)
+    if isinstance(res, ConfigError) and all(m.startswith("train.") for m in touched) and res.path.startswith("train"):
+        assert any(_tokens(res.path)[:2] == _tokens(m)[:2] or res.path == "train" for m in touched) or "val_seed" in res.path \
+            or "collect_stride" in res.path, (res, touched)  # a cross-field rule names the other field
+
+
+@given(data=st.data())
+def test_truncated_or_flipped_training_yaml(data):
+    raw = bytearray((ROOT / "configs" / "train_tiny.yaml").read_bytes().replace(b"base: paper_sim", f"base: {TRAIN_TINY['base']}".encode()))
+    i = data.draw(st.integers(0, len(raw) - 1), label="at")
+    kind = data.draw(st.sampled_from(["truncate", "flip", "insert"]), label="kind")
+    if kind == "truncate":
+        raw = raw[:i]
+    elif kind == "flip":
+        raw[i] ^= data.draw(st.integers(1, 255), label="xor")
+    else:
+        raw[i:i] = data.draw(st.sampled_from([b"\xff", b"[[[[", b"1: 2\n", b"  1e999", b"!!int x ", b"*a"]), label="insert")
+    p = TMP / "train_text.yaml"
+    p.write_bytes(bytes(raw))
+    train_outcome(p)
+
+
 # --------------------------------------------------------------------------------------------
 # Regression tests: loader bugs the fuzzing found (each raised something other than ConfigError)
 # --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text, path, why", [
+    (b"base: paper_sim\n\xff", "CONFIG", "cannot be read as UTF-8"),  # was UnicodeDecodeError
+    (b"base: paper_sim\noverrides: {1: 2}\n", "overrides.1", "dotted config path"),  # TypeError: keywords must be strings
+    (b"base: paper_sim\ntrain: {seed: 2020-13-45}\n", "CONFIG", "month must be"),  # ValueError from PyYAML
+    (b"base: paper_sim\ntrain: {critic_lr: 1" + b"0" * 400 + b"}\n", "train.critic_lr", "finite"),  # OverflowError
+    (b"base: paper_sim\ntrain: {seed: 100000000000000000000000000}\n", "train.seed", "64-bit"),  # PRNGKey would overflow
+    (b"base: paper_sim\ntrain: {critic_lr: .inf}\n", "train.critic_lr", "finite"),  # an infinite step was accepted
+    (b"base: " + b"[" * 3000, "CONFIG", "nested too deeply"),  # RecursionError
+])
+def test_regression_training_config_loader(tmp_path, text, path, why):
+    p = tmp_path / "t.yaml"
+    p.write_bytes(text)
+    with pytest.raises(ConfigError, match=why) as e:
+        train.load_train_config(p)
+    assert e.value.path == path
 
 
 def _doc(**changes):
