@@ -199,7 +199,7 @@ def replace_file(data, d: Path, name: str) -> bool:
     return False
 
 
-def mutate_manifest_field(data, d: Path) -> tuple[bool, bool]:
+def mutate_manifest_field(data, d: Path, base: str) -> tuple[bool, bool]:
     """Change one manifest field; returns (relevant, must_load)."""
     m = json.loads((d / "manifest.json").read_text())
     field = data.draw(st.sampled_from(["format_version", "dtype", "arrays", "array_entry", "content_sha256", "config", "config_leaf",
@@ -216,11 +216,13 @@ def mutate_manifest_field(data, d: Path) -> tuple[bool, bool]:
     elif field == "arrays":
         m["arrays"] = data.draw(JSON_VALUES, label="arrays")
     elif field == "array_entry":
+        if not isinstance(m.get("arrays"), dict):  # an earlier mutation replaced the whole field
+            m["arrays"] = {}
         n = data.draw(st.sampled_from(export.PARAM_NAMES + ("extra.array",)), label="array")
         sub = data.draw(st.sampled_from(["entry", "shape", "dtype", "delete"]), label="what")
         if sub == "delete":
             m["arrays"].pop(n, None)
-        elif sub == "entry" or n not in m["arrays"]:
+        elif sub == "entry" or not isinstance(m["arrays"].get(n), dict):
             m["arrays"][n] = data.draw(JSON_VALUES, label="entry")
         else:
             m["arrays"][n][sub] = data.draw(JSON_VALUES, label=sub)
@@ -230,6 +232,8 @@ def mutate_manifest_field(data, d: Path) -> tuple[bool, bool]:
     elif field == "config":
         m["config"] = data.draw(JSON_VALUES, label="config")
     elif field == "config_leaf":  # one config value changed: the config is not hashed, so it may load (with that config)
+        if not isinstance(m.get("config"), dict) or not m["config"] or not all(isinstance(v, dict) and v for v in m["config"].values()):
+            m["config"] = json.loads(json.dumps(ORIG[base][0]["config"]))  # an earlier mutation broke it: start again
         sec = data.draw(st.sampled_from(sorted(m["config"])), label="section")
         key = data.draw(st.sampled_from(sorted(m["config"][sec])), label="key")
         m["config"][sec][key] = data.draw(st.one_of(JSON_VALUES, st.sampled_from([1e308, -1.0, 0, 10**30, "0.5", [0.0] * 9])), label="value")
@@ -316,7 +320,7 @@ def test_changed_manifest_fields(data, base, n):
     d = fresh(base)
     relevant = must_load = False
     for i in range(n):
-        r, ml = mutate_manifest_field(data, d)
+        r, ml = mutate_manifest_field(data, d, base)
         relevant |= r
         must_load = (must_load or i == 0) and ml and not relevant
     check_load(d, base, relevant=relevant, must_load=must_load)
