@@ -8,6 +8,8 @@
                                       summary.json and figures in DIR
     covg run CONFIG [--out DIR] [--controller NAME] [--seed S]
                                       one episode of the configured scene and the paper's figure kinds
+    covg robustness CONFIG [--out DIR] [--scenes N] [--methods A,B] [--kinds K,L] [--levels 0,1,2]
+                                      success / collision versus fault level (docs/robustness.md)
 
 CONFIG is a path to a YAML file or the name of a built-in config (``paper_sim``, ``hardware``).
 Exit status: 0 on success, 2 on a config error (the message names the dotted path and the value).
@@ -135,6 +137,40 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _cmd_robustness(args) -> int:
+    from . import robustness
+    from .config import replace
+
+    cfg = resolve_config(args.config)
+    over: dict = {}
+    split = lambda s: [x.strip() for x in s.split(",") if x.strip()]  # noqa: E731
+    if args.scenes is not None:
+        over["robustness.scenes"] = args.scenes
+    if args.steps is not None:
+        over["robustness.steps"] = args.steps
+    if args.methods is not None:
+        over["robustness.methods"] = split(args.methods)
+    if args.kinds is not None:
+        over["robustness.kinds"] = split(args.kinds)
+    if args.levels is not None:
+        try:
+            over["robustness.levels"] = [float(x) for x in split(args.levels)]
+        except ValueError:
+            raise ConfigError("--levels", args.levels, "expected comma-separated numbers") from None
+    if args.seed is not None:
+        over["robustness.seed"] = args.seed
+    if args.scene_set is not None:
+        over["robustness.scene_set"] = args.scene_set
+    if args.full_rate:
+        over["robustness.reduced_rate"] = False
+    if over:
+        cfg = replace(cfg, **over)  # validated: errors name robustness.<field>
+    summary = robustness.run_robustness(cfg, args.out, progress=not args.no_progress)
+    print(f"wrote {args.out}: report.md, results.json/csv, per_episode.csv, tables and figures "
+          f"({summary['timing']['total_s']:.0f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="covg", description="CoVG-MPC visual servoing in JAX")
     sub = p.add_subparsers(dest="command", required=True)
@@ -186,6 +222,20 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--runs", type=int, default=None, help="paper-b: Monte-Carlo runs per disturbance level (default: the config's)")
     q.add_argument("--no-progress", action="store_true")
     q.set_defaults(func=_cmd_reproduce)
+
+    b = sub.add_parser("robustness", help="success and collision rate versus fault level (docs/robustness.md)")
+    b.add_argument("config", nargs="?", default="paper_sim")
+    b.add_argument("--out", default="out/robustness")
+    b.add_argument("--scenes", type=int, default=None, help="scenes per (fault kind, level) cell (robustness.scenes)")
+    b.add_argument("--steps", type=int, default=None, help="episode length in steps (robustness.steps)")
+    b.add_argument("--methods", default=None, help="comma-separated controllers (robustness.methods)")
+    b.add_argument("--kinds", default=None, help="comma-separated fault kinds (robustness.kinds)")
+    b.add_argument("--levels", default=None, help="comma-separated multiples of the nominal magnitudes (robustness.levels)")
+    b.add_argument("--seed", type=int, default=None)
+    b.add_argument("--scene-set", choices=("random", "fixed"), default=None, help="robustness.scene_set")
+    b.add_argument("--full-rate", action="store_true", help="the config's own dt and horizon (robustness.reduced_rate: false)")
+    b.add_argument("--no-progress", action="store_true")
+    b.set_defaults(func=_cmd_robustness)
 
     from . import train_cli
     from .nmpc import cli as nmpc_cli

@@ -423,6 +423,89 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
+class FaultsConfig:
+    """Faults injected into the closed loop (``faults.py``, docs/robustness.md). Every default is
+    "no fault". Probabilities are per step; relative errors are fractions (0.1 = 10%)."""
+
+    pixel_noise_std: float = _f(0.0, ge=0.0)  # px, extra Gaussian pixel noise on top of sim.pixel_noise_std
+    feature_dropout_prob: float = _f(0.0, ge=0.0, le=1.0)  # each feature missing (NaN, not visible), per feature per step
+    occlusion_duration: float = _f(0.0, ge=0.0)  # s: all four features missing during [start, start + duration)
+    occlusion_start: float = _f(2.0, ge=0.0)  # s, earliest occlusion start
+    occlusion_start_jitter: float = _f(6.0, ge=0.0)  # s: start drawn per scene uniformly in [start, start + jitter]
+    lidar_dropout_prob: float = _f(0.0, ge=0.0, le=1.0)  # each beam reports no hit, per beam per step
+    lidar_spurious_prob: float = _f(0.0, ge=0.0, le=1.0)  # each beam reports a spurious hit, per beam per step
+    lidar_spurious_range: tuple[float, float] = _f((0.3, 2.0), length=2, gt=0.0)  # m, spurious ranges uniform in [lo, hi]
+    actuator_delay_steps: float = _f(0.0, ge=0.0, le=3.0)  # steps; fractional d: floor(d) or floor(d) + 1 per scene
+    actuator_gain_error: float = _f(0.0, ge=0.0, lt=1.0)  # applied u_i = (1 + g_i) u_i, g_i ~ U[-e, e] per scene and channel
+    wheel_slip: float = _f(0.0, ge=0.0, le=1.0)  # realised v, omega = (1 - U[0, slip]) times commanded, per step
+    intrinsics_error: float = _f(0.0, ge=0.0, lt=1.0)  # true fx, fy, cx, cy = (1 + U[-e, e]) x assumed, per scene
+    depth_error: float = _f(0.0, ge=0.0, lt=1.0)  # depth given to the controller (Z*, initial estimate) x (1 + U[-e, e]), per scene
+
+    def _check(self, path: str) -> None:
+        lo, hi = self.lidar_spurious_range
+        if lo > hi:
+            raise ConfigError(f"{path}.lidar_spurious_range", self.lidar_spurious_range, "lo > hi")
+
+
+@dataclass(frozen=True)
+class NominalFaultsConfig(FaultsConfig):
+    """The nominal magnitude of each fault kind for ``covg robustness`` (level 1 = these values;
+    docs/robustness.md says why each is realistic). Same fields and rules as :class:`FaultsConfig`."""
+
+    pixel_noise_std: float = _f(2.0, ge=0.0)
+    feature_dropout_prob: float = _f(0.1, ge=0.0, le=1.0)
+    occlusion_duration: float = _f(2.0, ge=0.0)
+    lidar_dropout_prob: float = _f(0.1, ge=0.0, le=1.0)
+    lidar_spurious_prob: float = _f(0.01, ge=0.0, le=1.0)
+    actuator_delay_steps: float = _f(1.5, ge=0.0, le=3.0)
+    actuator_gain_error: float = _f(0.2, ge=0.0, lt=1.0)
+    wheel_slip: float = _f(0.2, ge=0.0, le=1.0)
+    intrinsics_error: float = _f(0.1, ge=0.0, lt=1.0)
+    depth_error: float = _f(0.3, ge=0.0, lt=1.0)
+
+
+@dataclass(frozen=True)
+class RobustnessConfig:
+    """``covg robustness`` (``robustness.py``): success and collision versus fault level."""
+
+    methods: tuple[str, ...] = _f(("covg_mpc", "mpc_hc", "ppc_ibvs", "ibvs"))
+    kinds: tuple[str, ...] = _f((
+        "pixel_noise", "feature_dropout", "occlusion", "lidar_dropout", "lidar_spurious", "actuator_delay",
+        "actuator_gain", "wheel_slip", "intrinsics", "depth", "combined",
+    ))
+    levels: tuple[float, ...] = _f((0.0, 0.5, 1.0, 2.0), ge=0.0)  # multiples of the nominal magnitude
+    nominal: NominalFaultsConfig = NominalFaultsConfig()
+    scenes: int = _f(32, ge=1)  # scenes per (fault kind, level) cell; the same scenes in every cell
+    seed: int = _f(1, ge=0)
+    scene_set: str = _f("random", choices=("random", "fixed"))  # the config's generator, or the configured scene jittered
+    reduced_rate: bool = True  # reproduce.RANDOM_OVERRIDES: dt = 0.1 s, H = 5, 300 steps
+    steps: int = _f(0, ge=0)  # 0: the steps of the config (after reduced_rate)
+    params: str = _f("untrained", choices=("untrained", "trained"))  # CoVG-MPC parameters
+
+    def _check(self, path: str) -> None:
+        from . import controllers, faults
+
+        for i, m in enumerate(self.methods):
+            if m not in controllers.NAMES:
+                raise ConfigError(f"{path}.methods[{i}]", m, f"unknown controller; choose from {list(controllers.NAMES)}")
+        if not self.methods:
+            raise ConfigError(f"{path}.methods", self.methods, "needs at least one method")
+        for i, k in enumerate(self.kinds):
+            if k not in faults.KINDS:
+                raise ConfigError(f"{path}.kinds[{i}]", k, f"unknown fault kind; choose from {list(faults.KINDS)}")
+        if not self.kinds:
+            raise ConfigError(f"{path}.kinds", self.kinds, "needs at least one fault kind")
+        if any(b <= a for a, b in zip(self.levels, self.levels[1:])) or not self.levels:
+            raise ConfigError(f"{path}.levels", self.levels, "levels must be a non-empty, strictly increasing list")
+        top = max(self.levels)
+        for k in self.kinds:
+            try:
+                faults.scaled_config(self.nominal, k, top)
+            except ConfigError as exc:
+                raise ConfigError(f"{path}.levels", self.levels, f"level {top} x nominal {k} is out of range: {exc}") from None
+
+
+@dataclass(frozen=True)
 class Config:
     camera: CameraConfig
     robot: RobotConfig
@@ -430,6 +513,8 @@ class Config:
     scene: SceneConfig
     controller: ControllerConfig = ControllerConfig()
     sim: SimConfig = SimConfig()
+    faults: FaultsConfig = FaultsConfig()  # docs/robustness.md; applied inside every rollout and sweep
+    robustness: RobustnessConfig = RobustnessConfig()
 
     def _check(self, path: str) -> None:
         if self.lidar.corridor_half_width < self.robot.safety_radius * 0.5:

@@ -20,6 +20,11 @@ keeps a frozen state (the plant and the controller stop updating, inputs are zer
 
 The plant is the same kinematic model the controller uses (eq. 8 with input saturation); the target
 moves as ``scene.target_points_at(t)``.
+
+Faults (``faults.py``, docs/robustness.md): ``rollout``, ``episode_metrics`` and ``run_batch`` take
+one ``faults.FaultParams`` per scene (traced, so one compile serves every fault kind and level), or
+realise the config's ``faults`` section; with every magnitude zero the result is bit-identical to
+the fault-free program (tests/test_faults.py).
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ class Trajectory:
     active: Array  # (T,) the episode was still running at this step
     info: ctl.StepInfo  # stacked over T
     target: Array  # (T+1, 3, 4) target points
+    u_applied: Array  # (T, 4) the input the plant realised (== u without actuator faults, faults.actuate)
 
 
 @struct.dataclass
@@ -91,8 +97,10 @@ class EpisodeMetrics:
     rms_px_t: Array  # (T,) RMS pixel error after each step (held after the episode ended)
 
 
-def sense(cfg: Config, scene: Scene, state: Array, t: Array, key: Array) -> tuple[ctl.Observation, camera.Projection]:
-    """Camera pixels (with Gaussian pixel noise) and the lidar scan at ``state`` and time ``t``."""
+def sense(cfg: Config, scene: Scene, state: Array, t: Array, key: Array, faults=None) -> tuple[ctl.Observation, camera.Projection]:
+    """Camera pixels (with Gaussian pixel noise) and the lidar scan at ``state`` and time ``t``.
+
+    ``faults`` (a ``faults.FaultParams``, optional): :func:`sensor_faults` applied to the result."""
     dtype = state.dtype
     k_px, k_lidar = jax.random.split(key)
     K = camera.Intrinsics.from_config(cfg.camera, dtype)
@@ -101,10 +109,41 @@ def sense(cfg: Config, scene: Scene, state: Array, t: Array, key: Array) -> tupl
     proj = camera.project(K, kin.points_in_camera(state, geom, P), cfg.camera.min_depth)
     noise = cfg.sim.pixel_noise_std * jax.random.normal(k_px, (8,), dtype)
     scan = lidar.scan(scene, state[:3], cfg.lidar, k_lidar if cfg.lidar.range_noise_std > 0 else None)
-    return ctl.Observation(s=proj.s + noise, visible=proj.visible, lidar=scan, state=state), proj
+    obs = ctl.Observation(s=proj.s + noise, visible=proj.visible, lidar=scan, state=state)
+    if faults is None:
+        return obs, proj
+    return sensor_faults(cfg, scene, state, t, key, faults, obs, proj)
+
+
+def sensor_faults(cfg: Config, scene: Scene, state: Array, t: Array, key: Array, faults, obs: ctl.Observation,
+                  proj: camera.Projection) -> tuple[ctl.Observation, camera.Projection]:
+    """The fault-free ``(obs, proj)`` of :func:`sense` made faulty (``faults.py``): with an
+    intrinsics error the camera projects with its true intrinsics (the same pixel-noise draw);
+    then extra pixel noise, feature dropouts and the marker occlusion; lidar beam dropouts and
+    spurious returns. Per-step randomness from ``fold_in(key, faults.FAULT_STREAM)``, so the
+    fault-free noise of ``key`` is unchanged. The returned projection is the true camera's,
+    noise-free and without dropouts (what the events judge). Every fault acts by a select, an
+    addition of 0 or a factor 1, so zero faults return ``(obs, proj)`` bit for bit."""
+    from . import faults as flt
+
+    dtype = state.dtype
+    k_px, _ = jax.random.split(key)
+    k_fpx, k_fdrop, k_flidar = jax.random.split(jax.random.fold_in(key, flt.FAULT_STREAM), 3)
+    geom = kin.Geometry.from_config(cfg.robot, dtype)
+    K_true = flt.true_intrinsics(faults, camera.Intrinsics.from_config(cfg.camera, dtype))
+    proj_t = camera.project(K_true, kin.points_in_camera(state, geom, target_points_at(scene, t)), cfg.camera.min_depth)
+    miscal = jnp.any(faults.intrinsics != 1.0)
+    proj = jax.tree_util.tree_map(lambda a, b: jnp.where(miscal, a, b), proj_t, proj)
+    noise = cfg.sim.pixel_noise_std * jax.random.normal(k_px, (8,), dtype)
+    s = jnp.where(miscal, proj_t.s + noise, obs.s) + flt.pixel_noise(faults, k_fpx, dtype)
+    s, visible = flt.corrupt_features(faults, t, s, proj.visible, k_fdrop)
+    scan = flt.corrupt_scan(faults, obs.lidar, k_flidar, cfg.lidar.max_range, cfg.lidar.offset_x)
+    return ctl.Observation(s=s, visible=visible, lidar=scan, state=obs.state), proj
 
 
 def plant_step(cfg: Config, state: Array, u: Array) -> Array:
+    """One step of the plant under the realised input ``u`` (eq. 8; actuator faults are applied
+    before, by ``faults.actuate``)."""
     limits = kin.Limits.from_config(cfg.robot, state.dtype)
     return kin.integrate(state, u, cfg.sim.dt, limits)
 
@@ -151,9 +190,15 @@ def update_events(cfg: Config, ev: Events, t: Array, err: Array, speed: Array, a
     )
 
 
-def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int, controller_step=None):
+def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int, controller_step=None, faults=None):
     """The scan of one episode; returns per-step outputs and the final carry. The controller is
-    ``cfg.controller.name`` (``controllers.py``; its config overrides are applied here)."""
+    ``cfg.controller.name`` (``controllers.py``; its config overrides are applied here).
+
+    ``faults`` (a ``faults.FaultParams``, optional; ``scene.s_star`` already the taught one, see
+    :func:`faulted_scene`): sensing faults in :func:`sense`; the controller is given the biased
+    depths (Z* and its initial estimate); the plant applies ``faults.actuate`` (delay buffer in the
+    carry, gain mismatch, wheel slip) to the command, and the stall event sees the realised speed.
+    Without ``faults`` the program is exactly the fault-free one."""
     from . import controllers
 
     dtype = scene.start_state.dtype
@@ -162,8 +207,17 @@ def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array
     step_fn = controller_step or (lambda p, c, o, sc: policy_step(cfg, p, c, o, sc.s_star, sc.Z_star))
     x0 = scene.start_state
     keys = jax.random.split(key, steps + 1)
-    obs0, proj0 = sense(cfg, scene, x0, jnp.zeros((), dtype), keys[0])
+    obs0, proj0 = sense(cfg, scene, x0, jnp.zeros((), dtype), keys[0], faults)
     c0 = init_fn(cfg, params, obs0, dtype)
+    ctl_scene = scene
+    extra0 = ()
+    if faults is not None:
+        from . import faults as flt
+
+        c0 = flt.bias_initial_depth(cfg, faults, c0)
+        ctl_scene = scene.replace(Z_star=flt.biased_depth(faults, scene.Z_star))
+        extra0 = (flt.init_buffer(dtype),)
+        act_keys = jax.random.split(jax.random.fold_in(key, flt.ACTUATOR_STREAM), steps)
     zero_i = jnp.zeros((), jnp.int32)
     ev0 = Events(
         done=~scene.valid, success=jnp.asarray(False), collision=jnp.asarray(False), stall=jnp.asarray(False),
@@ -172,28 +226,36 @@ def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array
     )
 
     def body(carry, k):
-        x, cs, obs, ev = carry
+        x, cs, obs, ev = carry[:4]
         active = ~ev.done
-        u, cs_new, info = step_fn(params, cs, obs, scene)
-        u = jnp.where(active, u, 0.0)
-        x1 = jnp.where(active, plant_step(cfg, x, u), x)
+        u_c, cs_new, info = step_fn(params, cs, obs, ctl_scene)
+        u = jnp.where(active, u_c, 0.0)
+        u_applied, extra1 = u, ()
+        if faults is not None:
+            u_f, buf1 = flt.actuate(faults, carry[4], u_c, act_keys[k])
+            extra1 = (jnp.where(active, buf1, carry[4]),)
+            # one plant step on the selected input, the same graph as the fault-free one: XLA
+            # contracts a*b+c to an FMA depending on the graph around it, so anything else (even
+            # a second plant step selected afterwards) does not reproduce the fault-free bits
+            u_applied = jnp.where(active, jnp.where(flt.actuator_active(faults), u_f, u_c), 0.0)
+        x1 = jnp.where(active, plant_step(cfg, x, u_applied), x)
         cs_new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), cs_new, cs)
         t1 = (k + 1).astype(dtype) * cfg.sim.dt
-        obs1, proj1 = sense(cfg, scene, x1, t1, keys[k + 1])
+        obs1, proj1 = sense(cfg, scene, x1, t1, keys[k + 1], faults)
         clr = true_clearance(cfg, scene, x1)
         err = rms_px(proj1.s, scene.s_star)
-        ev1 = update_events(cfg, ev, t1, err, jnp.abs(u[0]), jnp.all(proj1.visible), clr)
-        out = (x1, proj1.s, proj1.visible, u, clr, active, info, target_points_at(scene, t1))
-        return (x1, cs_new, obs1, ev1), out
+        ev1 = update_events(cfg, ev, t1, err, jnp.abs(u_applied[0]), jnp.all(proj1.visible), clr)
+        out = (x1, proj1.s, proj1.visible, u, clr, active, info, target_points_at(scene, t1), u_applied)
+        return (x1, cs_new, obs1, ev1) + extra1, out
 
-    carry, outs = jax.lax.scan(body, (x0, c0, obs0, ev0), jnp.arange(steps))
+    carry, outs = jax.lax.scan(body, (x0, c0, obs0, ev0) + extra0, jnp.arange(steps))
     head = (x0, proj0.s, proj0.visible, true_clearance(cfg, scene, x0), target_points_at(scene, jnp.zeros((), dtype)))
     return head, outs, carry
 
 
 def _metrics(cfg: Config, scene: Scene, head, outs, carry) -> EpisodeMetrics:
     x0, s0, _, clr0, _ = head
-    xs, ss, vis, us, clr, active, info, _ = outs
+    xs, ss, vis, us, clr, active, info = outs[:7]
     ev = carry[3]
     dt = cfg.sim.dt
     act = active.astype(xs.dtype)
@@ -230,16 +292,39 @@ def _metrics(cfg: Config, scene: Scene, head, outs, carry) -> EpisodeMetrics:
     )
 
 
+def faulted_scene(cfg: Config, faults, scene: Scene) -> Scene:
+    """The scene of a faulted episode: s* taught by showing with the true camera (unchanged
+    without intrinsics error, ``faults.taught_s_star``); the events and metrics judge against it."""
+    from . import faults as flt
+
+    taught = flt.taught_s_star(cfg, faults, scene.desired_state, scene.target_points, scene.s_star)
+    return scene.replace(s_star=taught)
+
+
+def _resolve_faults(cfg: Config, faults, key: Array, dtype):
+    """``faults`` if given, else the realisation of ``cfg.faults`` for the episode ``key``
+    (``faults.for_config`` draws the same for a batch), else None."""
+    from . import faults as flt
+
+    if faults is None and flt.active(cfg.faults):
+        faults = flt.sample(flt.FaultLevels.from_config(cfg.faults, dtype), jax.random.fold_in(key, flt.SAMPLE_STREAM))
+    return faults
+
+
 @functools.partial(jax.jit, static_argnums=(0, 4))
-def rollout(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int | None = None):
+def rollout(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int | None = None, faults=None):
     """One closed-loop episode of ``steps`` (default ``cfg.sim.steps``) control steps.
 
-    Returns ``(Trajectory, EpisodeMetrics)``.
+    ``faults``: a ``faults.FaultParams`` (traced), or None for the ``faults`` section of ``cfg``
+    (none by default). Returns ``(Trajectory, EpisodeMetrics)``.
     """
     steps = cfg.sim.steps if steps is None else steps
-    head, outs, carry = _episode(cfg, params, scene, key, steps)
+    faults = _resolve_faults(cfg, faults, key, scene.start_state.dtype)
+    if faults is not None:
+        scene = faulted_scene(cfg, faults, scene)
+    head, outs, carry = _episode(cfg, params, scene, key, steps, faults=faults)
     x0, s0, v0, c0, P0 = head
-    xs, ss, vis, us, clr, active, info, Ps = outs
+    xs, ss, vis, us, clr, active, info, Ps, u_applied = outs
     traj = Trajectory(
         states=jnp.concatenate([x0[None], xs]),
         s=jnp.concatenate([s0[None], ss]),
@@ -249,18 +334,29 @@ def rollout(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array,
         active=active,
         info=info,
         target=jnp.concatenate([P0[None], Ps]),
+        u_applied=u_applied,
     )
     return traj, _metrics(cfg, scene, head, outs, carry)
 
 
-def episode_metrics(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int | None = None) -> EpisodeMetrics:
-    """Metrics of one episode without keeping the trajectory (what sweeps vmap)."""
+def episode_metrics(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int | None = None,
+                    faults=None) -> EpisodeMetrics:
+    """Metrics of one episode without keeping the trajectory (what sweeps vmap); ``faults`` as
+    in :func:`rollout`."""
     steps = cfg.sim.steps if steps is None else steps
-    head, outs, carry = _episode(cfg, params, scene, key, steps)
+    faults = _resolve_faults(cfg, faults, key, scene.start_state.dtype)
+    if faults is not None:
+        scene = faulted_scene(cfg, faults, scene)
+    head, outs, carry = _episode(cfg, params, scene, key, steps, faults=faults)
     return _metrics(cfg, scene, head, outs, carry)
 
 
-def _batched_metrics(cfg: Config, params, scenes: Scene, keys: Array, steps: int):
+def _batched_metrics(cfg: Config, params, scenes: Scene, keys: Array, steps: int, faults=None):
+    if faults is not None:
+        g = lambda skf: episode_metrics(cfg, params, skf[0], skf[1], steps, skf[2])  # noqa: E731
+        if cfg.sim.batching == "map":
+            return jax.lax.map(g, (scenes, keys, faults), batch_size=cfg.sim.map_batch)
+        return jax.vmap(g)((scenes, keys, faults))
     f = lambda sk: episode_metrics(cfg, params, sk[0], sk[1], steps)  # noqa: E731
     if cfg.sim.batching == "map":
         return jax.lax.map(f, (scenes, keys), batch_size=cfg.sim.map_batch)
@@ -274,13 +370,21 @@ def scene_mesh(devices=None):
 
 
 @functools.lru_cache(maxsize=16)
-def make_batch_fn(cfg: Config, steps: int, mesh=None):
+def make_batch_fn(cfg: Config, steps: int, mesh=None, faulted: bool = False):
     """A jitted ``(params, scenes, keys) -> EpisodeMetrics`` for one chunk, sharded over ``mesh``
-    along the scene axis (replicated params). The chunk size must divide by the device count."""
+    along the scene axis (replicated params). The chunk size must divide by the device count.
+    ``faulted``: ``(params, scenes, keys, faults) -> EpisodeMetrics`` with one ``faults.FaultParams``
+    per scene (traced: one compile serves every fault kind and level)."""
     fn = functools.partial(_batched_metrics, cfg, steps=steps)
+    P = jax.sharding.PartitionSpec
+    if faulted:
+        if mesh is None or mesh.size == 1:
+            return jax.jit(lambda p, s, k, f: fn(p, s, k, faults=f))
+        shard = jax.sharding.NamedSharding(mesh, P("scenes"))
+        repl = jax.sharding.NamedSharding(mesh, P())
+        return jax.jit(lambda p, s, k, f: fn(p, s, k, faults=f), in_shardings=(repl, shard, shard, shard), out_shardings=shard)
     if mesh is None or mesh.size == 1:
         return jax.jit(lambda p, s, k: fn(p, s, k))
-    P = jax.sharding.PartitionSpec
     shard = jax.sharding.NamedSharding(mesh, P("scenes"))
     repl = jax.sharding.NamedSharding(mesh, P())
     return jax.jit(lambda p, s, k: fn(p, s, k), in_shardings=(repl, shard, shard), out_shardings=shard)
@@ -298,18 +402,28 @@ def pad_to(tree, n: int):
 _COMPILED: dict = {}  # compiled chunk functions, by (function, shapes): a second sweep does not recompile
 
 
-def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None = None, mesh=None, progress=None, timings=None):
+def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None = None, mesh=None, progress=None, timings=None,
+              faults=None):
     """Metrics for every scene, in chunks of ``sim.chunk_size`` (rounded up to a multiple of the
     device count), each chunk one jitted, vmapped (and sharded) call. Identical per scene whatever
     the chunking or sharding. ``progress(done, total)`` is called after each chunk; ``timings``
-    (a dict), if given, receives ``compile_s`` and ``run_s``."""
+    (a dict), if given, receives ``compile_s`` and ``run_s``.
+
+    ``faults``: one ``faults.FaultParams`` per scene (leading axis N), or None for the ``faults``
+    section of ``cfg`` (realised per scene from ``keys``, as :func:`rollout` does; none by
+    default). The compiled program does not depend on the fault magnitudes."""
     import time
 
+    from . import faults as flt
+
     steps = cfg.sim.steps if steps is None else steps
+    if faults is None:
+        faults = flt.for_config(cfg, keys, scenes.start_state.dtype)
+    cfg = flt.strip(cfg)
     n = int(keys.shape[0])
     ndev = 1 if mesh is None else mesh.size
     chunk = int(math.ceil(min(cfg.sim.chunk_size, n) / ndev) * ndev)
-    fn = make_batch_fn(cfg, steps, mesh)
+    fn = make_batch_fn(cfg, steps, mesh, faults is not None)
     compiled = None
     parts = []
     t_compile = t_run = 0.0
@@ -318,16 +432,17 @@ def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None
         sl = lambda a: a[start:stop]  # noqa: E731
         sc = pad_to(jax.tree_util.tree_map(sl, scenes), chunk)
         ks = pad_to(sl(keys), chunk)
+        args = (params, sc, ks) if faults is None else (params, sc, ks, pad_to(jax.tree_util.tree_map(sl, faults), chunk))
         if compiled is None:
             t0 = time.perf_counter()
-            sig = (fn, chunk, str(jax.tree_util.tree_structure((params, sc))),
-                   tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves((params, sc, ks))))
+            sig = (fn, chunk, str(jax.tree_util.tree_structure(args)),
+                   tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves(args)))
             compiled = _COMPILED.get(sig)
             if compiled is None:
-                compiled = _COMPILED[sig] = fn.lower(params, sc, ks).compile()
+                compiled = _COMPILED[sig] = fn.lower(*args).compile()
             t_compile = time.perf_counter() - t0
         t0 = time.perf_counter()
-        out = compiled(params, sc, ks)
+        out = compiled(*args)
         parts.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: stop - start], out))
         t_run += time.perf_counter() - t0
         if progress is not None:
