@@ -411,7 +411,7 @@ TRAIN_TINY["base"] = str(ROOT / "configs" / "paper_sim.yaml")
 
 def train_outcome(path):
     try:
-        cfg, tc, raw = train.load_train_config(path)
+        cfg, tc, _ = train.load_train_config(path)
     except ConfigError as exc:
         assert isinstance(exc.path, str) and exc.path and str(exc).startswith(exc.path + ":"), exc
         assert len(str(exc)) < 3000
