@@ -631,7 +631,7 @@ class OnlineController:
         if self.state is None:
             self.state = self._init(self.params, obs)
         elif drop_transition or not sample_ok:
-            self.state = self.state.replace(has_prev=jnp.asarray(False))
+            self.state = self.state.replace(has_prev=np.asarray(False))
         learned = bool(self._learns and bool(self.state.has_prev))
         prev_critic = self.state.critic
         u_core, new_state, info = self._step(self.params, self.state, obs, self.s_star, self.Z_star)
@@ -655,9 +655,9 @@ class OnlineController:
         u = guard.limit_input(u_cmd, self.u_applied, cfg)
         overridden = bool(np.any(np.abs(u - np.where(np.isfinite(u_core), u_core, np.inf)) > 1e-6 * (1.0 + np.abs(u))))
         if overridden:
-            new_state = new_state.replace(u_last=jnp.asarray(u, self.dtype), plan_ok=jnp.asarray(False))
+            new_state = new_state.replace(u_last=u.astype(self.np_dtype), plan_ok=np.asarray(False))
         if reasons or overridden:  # the transition out of this sample is not learned from either
-            new_state = new_state.replace(has_prev=jnp.asarray(False))
+            new_state = new_state.replace(has_prev=np.asarray(False))
         self.state = new_state
         self.last_time = t
         return self._finish(u, reasons, flags, learned, detail)

@@ -52,6 +52,7 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, default=1000, help="record a sample every N steps")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--tracemalloc", action="store_true", help="report the Python allocations that grew after warm-up")
     args = ap.parse_args(argv)
 
     import jax
@@ -73,8 +74,9 @@ def main(argv=None) -> int:
     P0 = scene.target_points
 
     @jax.jit
-    def world(x, u, t, key):
+    def world(x, u, t, k):
         """Plant step, then the camera and lidar at the new state with the moving target."""
+        key = jax.random.fold_in(key0, k)
         x1 = sim.plant_step(cfg, x, u)
         w = 2 * math.pi * t / 60.0
         off = jnp.stack([0.3 * jnp.sin(2 * w), 0.6 * jnp.sin(w), jnp.zeros_like(w)])
@@ -83,19 +85,26 @@ def main(argv=None) -> int:
         return x1, obs.s, proj.visible, obs.lidar.ranges, obs.lidar.hit, sim.true_clearance(cfg, sc, x1)
 
     rng = np.random.default_rng(args.seed)
-    key = jax.random.PRNGKey(args.seed)
+    key0 = jax.random.PRNGKey(args.seed)
     x0 = np.asarray(scene.start_state, np.float32)
     B = cfg.lidar.num_beams
-    x = jnp.asarray(x0)
-    u = jnp.zeros(4, jnp.float32)
+    x = x0
+    u = np.zeros(4, np.float32)
     t_sim = 0.0
     ep_start = 0.0
     lat = np.zeros(args.steps)
     samples = []
     collisions = resets = 0
     w0 = time.perf_counter()
-    x, s, vis, ranges, hit, clr = world(x, u, jnp.float32(0.0), key)
+    x, s, vis, ranges, hit, clr = world(x, u, jnp.float32(0.0), np.int32(0))
+    snap0 = None
+    if args.tracemalloc:
+        import tracemalloc
+
+        tracemalloc.start()
     for k in range(args.steps):
+        if args.tracemalloc and k == args.steps // 5:
+            snap0 = tracemalloc.take_snapshot()
         # --- faults on the sensor data
         s_np = np.asarray(s, np.float64) + rng.normal(0.0, 1.0, 8)
         vis_np = np.asarray(vis).copy()
@@ -115,15 +124,14 @@ def main(argv=None) -> int:
         lat[k] = time.perf_counter() - c0
         # --- the world
         t_sim += dt
-        key, sub = jax.random.split(key)
-        x, s, vis, ranges, hit, clr = world(x, jnp.asarray(u_np, jnp.float32), jnp.float32(t_sim), sub)
+        x, s, vis, ranges, hit, clr = world(x, u_np.astype(np.float32), np.float32(t_sim), np.int32(k + 1))
         if float(clr) < 0:
             collisions += 1
         if float(clr) < 0 or t_sim - ep_start >= args.episode:
             resets += 1
             ep_start = t_sim
-            x = jnp.asarray(x0)
-            x, s, vis, ranges, hit, clr = world(x, jnp.zeros(4, jnp.float32), jnp.float32(t_sim), sub)
+            x = x0
+            x, s, vis, ranges, hit, clr = world(x, np.zeros(4, np.float32), np.float32(t_sim), np.int32(k + 1))
         if k % args.every == 0 or k == args.steps - 1:
             c = oc.state.critic
             ev = [np.linalg.eigvalsh(np.asarray(L, np.float64)) for L in (c.L_risk, c.L_safe)]
@@ -137,6 +145,11 @@ def main(argv=None) -> int:
                 print(f"step {k:>7d}  t={t_sim:8.1f}s  rss={samples[-1]['rss_mib']:.0f} MiB  "
                       f"cond(P_risk)={samples[-1]['cond_risk']:.3g}  p99={samples[-1]['p99_ms_window']:.2f} ms  {oc.status}", flush=True)
     wall = time.perf_counter() - w0
+    if snap0 is not None:
+        top = tracemalloc.take_snapshot().compare_to(snap0, "lineno")[:8]
+        print("Python allocations grown since 20% of the run:")
+        for stat in top:
+            print("  ", stat)
     P_r, P_s = oc.critic
     spd = bool(np.all(np.linalg.eigvalsh(P_r) > 0) and np.all(np.linalg.eigvalsh(P_s) > 0))
     bound = float(adp.log_eig_condition_bound(adp.TDSettings()))
@@ -187,7 +200,7 @@ def main(argv=None) -> int:
             ax[1].axhline(bound, ls="--", c="k", lw=0.8, label="bound")
             ax[1].set(xlabel="minutes at 50 Hz", ylabel="condition number", title="critic")
             ax[1].legend()
-            ax[2].plot(st_, [smp["p99_ms_window"] for smp in samples])
+            ax[2].semilogy(st_[1:], [smp["p99_ms_window"] for smp in samples[1:]])  # the first window holds the compile
             ax[2].set(xlabel="minutes at 50 Hz", ylabel="p99 step (ms)", title="latency (per window)")
             fig.tight_layout()
             fig.savefig(out / "soak.png", dpi=110)
