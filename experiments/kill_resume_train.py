@@ -8,7 +8,7 @@
    sends SIGKILL as soon as checkpoint ``<step>`` of the first ``--kill-at`` point has appeared (after
    ``--delay`` seconds more), and checks that the process died by signal 9. A point
    ``STAGE:STEP:write`` kills while that checkpoint is being written (its temporary
-   ``<step>.orbax-checkpoint-tmp-*`` folder exists), leaving a half-written checkpoint behind;
+   ``<step>.orbax-checkpoint-tmp*`` folder exists), leaving a half-written checkpoint behind;
 3. ``covg train CONFIG --out B --resume`` continues; with more ``--kill-at`` points this resume is
    killed the same way at the next one, and so on; the last resume runs to completion;
 4. A and B are compared: the final parameters (``train.final_params``, what ``covg export``
