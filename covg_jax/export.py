@@ -174,6 +174,7 @@ def write_bundle(path: str | Path, cfg: Config, params: ctl.ControllerParams, dt
         "config": config_to_dict(cfg),
         "arrays": {n: {"shape": list(arrays[n].shape), "dtype": str(arrays[n].dtype)} for n in PARAM_NAMES},
         "content_sha256": arrays_hash(arrays),
+        "config_sha256": config_hash(config_to_dict(cfg)),
         "dtype": dtype,
         "source": source or {},
         "functions": {},
@@ -247,10 +248,24 @@ def read_manifest(path: str | Path) -> dict:
     return man
 
 
+def config_hash(config: dict) -> str:
+    """SHA-256 of a manifest's ``config`` object (canonical JSON: sorted keys, no spaces)."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
 def load_bundle(path: str | Path, dtype=jnp.float64) -> tuple[dict, Config, ctl.ControllerParams]:
     """``(manifest, cfg, params)`` from a verified bundle (see the module docstring for the checks)."""
     path = Path(path)
     man = read_manifest(path)
+    want = man.get("config_sha256")
+    if not isinstance(want, str):
+        raise BundleError(f"{path}: manifest has no config_sha256 (the config must be hash-protected; re-export the bundle)")
+    try:
+        got = config_hash(man["config"])
+    except (TypeError, ValueError, RecursionError) as exc:
+        raise BundleError(f"{path}: manifest config cannot be hashed: {exc}") from None
+    if got != want:
+        raise BundleError(f"{path}: config hash mismatch: the manifest config hashes to {got[:16]}..., the manifest says {want[:16]}...")
     try:
         cfg = config_from_dict(man["config"])
     except Exception as exc:  # noqa: BLE001 - ConfigError names the field

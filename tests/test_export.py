@@ -87,6 +87,17 @@ def test_wrong_hash_is_refused(bundle):
         export.load_bundle(bundle)
 
 
+def test_changed_or_unhashed_config_is_refused(bundle):
+    """The manifest config is hash-protected: a valid-looking edit (another focal length) or a
+    removed hash is refused, not loaded with the edited config."""
+    _edit_manifest(bundle, lambda m: m["config"]["camera"].__setitem__("fx", m["config"]["camera"]["fx"] * 1.1))
+    with pytest.raises(export.BundleError, match="config hash mismatch"):
+        export.load_bundle(bundle)
+    _edit_manifest(bundle, lambda m: m.pop("config_sha256"))
+    with pytest.raises(export.BundleError, match="no config_sha256"):
+        export.load_bundle(bundle)
+
+
 def test_missing_manifest_and_function_are_refused(bundle):
     with pytest.raises(export.BundleError, match="no serialized function"):
         export.load_function(bundle)

@@ -35,7 +35,7 @@ from hypothesis import given, strategies as st
 
 from covg_jax import controller as ctl, export
 from covg_jax.config import config_from_dict, replace, resolve_config
-from covg_jax.export import BundleError
+from covg_jax.export import BundleError, config_hash
 
 ROOT = Path(__file__).resolve().parent.parent
 CFG = replace(resolve_config("paper_sim"), **{"lidar.num_beams": 31, "controller.horizon": 4})
@@ -134,9 +134,13 @@ JSON_VALUES = st.recursive(
 FILES = ("manifest.json", "params.npz", "step_float64.jaxexport", "step_float32.jaxexport")
 
 
-def _edit_manifest(d: Path, f) -> None:
+def _edit_manifest(d: Path, f, rehash_config: bool = True) -> None:
+    """Edit the manifest; by default re-hash its config, as a crafted bundle would (to reach the
+    checks behind the config hash)."""
     m = json.loads((d / "manifest.json").read_text())
     f(m)
+    if rehash_config and isinstance(m.get("config"), dict):
+        m["config_sha256"] = config_hash(m["config"])
     (d / "manifest.json").write_text(json.dumps(m, indent=1))
 
 
@@ -202,8 +206,8 @@ def replace_file(data, d: Path, name: str) -> bool:
 def mutate_manifest_field(data, d: Path, base: str) -> tuple[bool, bool]:
     """Change one manifest field; returns (relevant, must_load)."""
     m = json.loads((d / "manifest.json").read_text())
-    field = data.draw(st.sampled_from(["format_version", "dtype", "arrays", "array_entry", "content_sha256", "config", "config_leaf",
-                                       "functions", "irrelevant", "drop", "unknown_top"]), label="field")
+    field = data.draw(st.sampled_from(["format_version", "dtype", "arrays", "array_entry", "content_sha256", "config_sha256", "config",
+                                       "config_leaf", "functions", "irrelevant", "drop", "unknown_top"]), label="field")
     relevant, must_load = True, False
     if field == "format_version":
         m["format_version"] = data.draw(JSON_VALUES, label="format_version")
@@ -229,14 +233,21 @@ def mutate_manifest_field(data, d: Path, base: str) -> tuple[bool, bool]:
     elif field == "content_sha256":
         h = m["content_sha256"] if isinstance(m["content_sha256"], str) and m["content_sha256"] else "0" * 64  # a 2nd mutation
         m["content_sha256"] = data.draw(st.one_of(JSON_VALUES, st.just(h[:-1] + ("0" if h[-1] != "0" else "1")), st.just(h.upper()), st.just(h[:32])), label="hash")
+    elif field == "config_sha256":
+        m["config_sha256"] = data.draw(st.one_of(JSON_VALUES, st.just("0" * 64)), label="config hash")
     elif field == "config":
         m["config"] = data.draw(JSON_VALUES, label="config")
-    elif field == "config_leaf":  # one config value changed: the config is not hashed, so it may load (with that config)
+    elif field == "config_leaf":  # one config value changed, and (sometimes) re-hashed so the config checks behind the hash run
         if not isinstance(m.get("config"), dict) or not m["config"] or not all(isinstance(v, dict) and v for v in m["config"].values()):
             m["config"] = json.loads(json.dumps(ORIG[base][0]["config"]))  # an earlier mutation broke it: start again
         sec = data.draw(st.sampled_from(sorted(m["config"])), label="section")
         key = data.draw(st.sampled_from(sorted(m["config"][sec])), label="key")
         m["config"][sec][key] = data.draw(st.one_of(JSON_VALUES, st.sampled_from([1e308, -1.0, 0, 10**30, "0.5", [0.0] * 9])), label="value")
+        if data.draw(st.booleans(), label="rehash"):
+            try:
+                m["config_sha256"] = config_hash(m["config"])
+            except (TypeError, ValueError, RecursionError):
+                pass
     elif field == "functions":
         m["functions"] = data.draw(st.one_of(JSON_VALUES, st.just({"float64": {"file": "../params.npz", "sha256": "0" * 64, "dtype": "float64"}})), label="functions")
         relevant = False  # load_bundle does not use the functions, but read_manifest checks their types
@@ -247,7 +258,7 @@ def mutate_manifest_field(data, d: Path, base: str) -> tuple[bool, bool]:
     elif field == "drop":
         k = data.draw(st.sampled_from(sorted(m)), label="key")
         del m[k]
-        relevant = k in ("format_version", "config", "arrays", "content_sha256")
+        relevant = k in ("format_version", "config", "arrays", "content_sha256", "config_sha256")
         must_load = k in ("created_utc", "library_version", "jax_version", "source", "library", "dtype", "functions")
     else:
         m[data.draw(st.text(min_size=1, max_size=8).filter(lambda s: s not in m), label="new key")] = data.draw(JSON_VALUES, label="value")
