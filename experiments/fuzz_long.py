@@ -1,8 +1,8 @@
-"""The config and bundle fuzz tests under the hypothesis "long" profile (tests/conftest.py).
+"""The config, bundle and online-step fuzz tests under the hypothesis "long" profile (tests/conftest.py).
 
-    PYTHONPATH=. python experiments/fuzz_long.py [--examples 1000] [--only config|bundle] [--seed S]
+    PYTHONPATH=. python experiments/fuzz_long.py [--examples 1000] [--only config|bundle|online] [--seed S]
 
-Runs ``pytest tests/test_fuzz_config.py tests/test_fuzz_bundle.py`` with ``HYPOTHESIS_PROFILE=long``
+Runs ``pytest`` on the fuzz tests of FILES (config, bundle, and the OnlineController.step fuzz) with ``HYPOTHESIS_PROFILE=long``
 and ``FUZZ_EXAMPLES=<examples>`` (examples per property test; the default run uses the "ci" profile),
 with hypothesis statistics on, and sums the examples hypothesis ran per file. The pytest output
 (the falsifying example of any failure included) goes to stdout; the last line is one JSON object
@@ -23,11 +23,13 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-FILES = {"config": "tests/test_fuzz_config.py", "bundle": "tests/test_fuzz_bundle.py"}
+FILES = {"config": "tests/test_fuzz_config.py", "bundle": "tests/test_fuzz_bundle.py",
+         "online": "tests/test_guard.py::test_fuzz_online_step_never_fails_open"}  # OnlineController.step sequences
 # hypothesis --hypothesis-show-statistics, one line per phase (explicit, reuse, generate, shrink):
 # "- 30 passing, 0 failing, and 0 invalid test cases" (older: "30 passing examples, 0 failing examples, ...")
 _STAT = re.compile(r"(\d+) passing(?: examples?)?, (\d+) failing(?: examples?)?,(?: and)? (\d+) invalid")
-_TEST = re.compile(r"^(tests/test_fuzz_(config|bundle)\.py)::(\S+?):\s*$")
+_TEST = re.compile(r"^(tests/test_\w+\.py)::(\S+?):\s*$")
+_KEY = {f.split("::")[0]: k for k, f in FILES.items()}
 
 
 def count_examples(output: str) -> dict:
@@ -38,7 +40,9 @@ def count_examples(output: str) -> dict:
     for line in output.splitlines():
         m = _TEST.match(line.strip())
         if m:
-            which = m.group(2)
+            which = _KEY.get(m.group(1))
+            if which is None:
+                continue
             if m.group(0) not in seen:
                 seen.add(m.group(0))
                 counts[which]["property_tests"] += 1
@@ -82,9 +86,9 @@ def main(argv=None) -> int:
     counts = count_examples(proc.stdout)
     figures = {
         "profile": "long", "examples_per_test": args.examples, "seed": args.seed,
-        "examples_config": counts["config"]["examples"], "examples_bundle": counts["bundle"]["examples"],
-        "property_tests_config": counts["config"]["property_tests"], "property_tests_bundle": counts["bundle"]["property_tests"],
-        "invalid_examples": counts["config"]["invalid"] + counts["bundle"]["invalid"],
+        **{f"examples_{k}": counts[k]["examples"] for k in FILES},
+        **{f"property_tests_{k}": counts[k]["property_tests"] for k in FILES},
+        "invalid_examples": sum(c["invalid"] for c in counts.values()),
         "tests": tests, "failures": failures + errors, "skipped": skipped, "pytest_rc": proc.returncode,
         "wall_s": round(wall, 1),
     }
