@@ -475,7 +475,7 @@ class RobustnessConfig:
     ))
     levels: tuple[float, ...] = _f((0.0, 0.5, 1.0, 2.0), ge=0.0)  # multiples of the nominal magnitude
     nominal: NominalFaultsConfig = NominalFaultsConfig()
-    scenes: int = _f(32, ge=1)  # scenes per (fault kind, level) cell; the same scenes in every cell
+    scenes: int = _f(40, ge=1)  # scenes per (fault kind, level) cell; the same scenes in every cell
     seed: int = _f(1, ge=0)
     scene_set: str = _f("random", choices=("random", "fixed"))  # the config's generator, or the configured scene jittered
     reduced_rate: bool = True  # reproduce.RANDOM_OVERRIDES: dt = 0.1 s, H = 5, 300 steps
