@@ -156,8 +156,9 @@ def tables(rc: RobustnessConfig, results: dict) -> dict[str, str]:
     methods = list(results)
     first = results[methods[0]]["cells"]
     md = {}
-    for key, title in (("success", "success"), ("collision", "collision"), ("reached_goal", "region")):
-        header = ["fault kind", "level", "magnitude"] + [f"{results[m]['label']} {key.replace('_', ' ')} % [95% CI]" for m in methods]
+    for key, title, words in (("success", "success", "success"), ("collision", "collision", "collision"),
+                              ("reached_goal", "region", "in target region")):
+        header = ["fault kind", "level", "magnitude"] + [f"{results[m]['label']} {words} % [95% CI]" for m in methods]
         rows = []
         for i, cell in enumerate(first):
             rows.append([cell["kind"], f"{cell['level']:g}", cell["magnitude"]] + [_pct(results[m]["cells"][i][key]) for m in methods])
