@@ -26,6 +26,7 @@ the function, its file hash.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -495,15 +496,25 @@ class OnlineController:
                 u, c1, info = ctl.step(cfg_, p, c, o, ss, zs)
                 return u, c1, {"kappa": info.kappa, "td_delta": info.td_delta, "qp_status": info.qp_status, "flags": info.flags}
 
-            self._step = jax.jit(step)
+            self._jit_step = jitted = jax.jit(step)
+            host = functools.partial(jax.tree_util.tree_map, np.asarray)
+
+            def run(p, c, o, ss, zs):  # uniform host arguments: one compile (see the function path)
+                return jitted(p, host(c), host(o), ss, zs)
+
+            self._step = run
         else:
             _, _, (tp, tcs, to, n_p, n_c, n_o) = flat_step(cfg, self.dtype)
             self._treedefs = (tcs, n_c)
-            call = jax.jit(exported.call)
-            self._flat_params = list(jax.tree_util.tree_leaves(self.params))
+            call = self._call = jax.jit(exported.call)
+            # every argument as a host numpy array: the jitted exported call keys its cache on the
+            # argument kinds too (numpy vs device arrays), and a mix recompiled it (seconds) the
+            # first time the guard replaced a state leaf
+            self._flat_params = [np.asarray(a) for a in jax.tree_util.tree_leaves(self.params)]
 
             def step(p, c, o, ss, zs):
-                outs = call(*self._flat_params, *jax.tree_util.tree_leaves(c), *jax.tree_util.tree_leaves(o), ss, zs)
+                args = [np.asarray(a) for a in (*jax.tree_util.tree_leaves(c), *jax.tree_util.tree_leaves(o), ss, zs)]
+                outs = call(*self._flat_params, *args)
                 u = outs[0]
                 c1 = jax.tree_util.tree_unflatten(tcs, outs[1:1 + n_c])
                 return u, c1, dict(zip(("kappa", "td_delta", "qp_status", "flags"), outs[1 + n_c:]))

@@ -1,7 +1,9 @@
 """Latency of ``OnlineController.step`` (covg_jax/export.py): a loaded bundle fed one recorded episode
 of the paper scene, sample by sample, as a robot loop would (host arrays in, host input out,
-including the observation conversion and the online TD update). Goal: p99 < 2 ms (a 50 Hz loop
-leaves 20 ms).
+including the observation checks of the guard and the online TD update). Goal: p99 < 2 ms (a 50
+Hz loop leaves 20 ms). ``max |u - rollout u|`` compares with the recorded (unguarded) rollout on
+the steps whose status is ok; ``non_ok_steps`` counts those where the guard intervened (e.g. the
+recorded robot inside r_f), which differ by design.
 
     python experiments/bench_online.py [--bundle checkpoints/paper_sim] [--steps 300] [--dtype float32]
                                        [--path params|function|both]
@@ -59,11 +61,12 @@ def main() -> int:
     out = {}
     print(f"bundle {args.bundle} ({man['content_sha256'][:12]}), {args.dtype}, {args.steps} steps, devices {jax.devices()}, "
           f"{os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f}")
-    print(f"{'path':10s} {'median':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s} {'max |u - rollout u|':>20s}")
+    print(f"{'path':10s} {'median':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s} {'max |u - rollout u|':>20s} {'non-ok':>7s}")
     # the paths are timed interleaved, step by step on the same samples, so both see the same load
     ocs = {p: export.OnlineController.load(args.bundle, use_function=p == "function", dtype=args.dtype) for p in paths}
     times = {p: [] for p in paths}
     err = {p: 0.0 for p in paths}
+    guarded = {p: 0 for p in paths}
     for k in range(n):
         for p, oc in ocs.items():
             t0 = time.perf_counter()
@@ -71,15 +74,18 @@ def main() -> int:
             t1 = time.perf_counter()
             if k >= warm:
                 times[p].append(t1 - t0)
-            err[p] = max(err[p], float(np.max(np.abs(u - np.asarray(traj.u[k])))))
+            if oc.status.ok:  # where the guard intervenes (e.g. inside r_f) the rollout's unguarded input differs by design
+                err[p] = max(err[p], float(np.max(np.abs(u - np.asarray(traj.u[k])))))
+            else:
+                guarded[p] += 1
     for p in paths:
         ms = 1e3 * np.asarray(times[p])
         med, p90, p99, mx = (float(v) for v in (np.median(ms), np.percentile(ms, 90), np.percentile(ms, 99), ms.max()))
-        print(f"{p:10s} {med:7.3f}ms {p90:7.3f}ms {p99:7.3f}ms {mx:7.3f}ms {err[p]:20.2e}")
+        print(f"{p:10s} {med:7.3f}ms {p90:7.3f}ms {p99:7.3f}ms {mx:7.3f}ms {err[p]:20.2e} {guarded[p]:7d}")
         suffix = "" if p == "params" else "_function"
         out.update({f"median_step_ms{suffix}": round(med, 4), f"p90_step_ms{suffix}": round(p90, 4),
                     f"p99_step_ms{suffix}": round(p99, 4), f"max_step_ms{suffix}": round(mx, 4),
-                    f"max_abs_u_diff_vs_rollout{suffix}": err[p]})
+                    f"max_abs_u_diff_vs_rollout{suffix}": err[p], f"non_ok_steps{suffix}": guarded[p]})
     goal = 2.0
     out.update({"goal_p99_ms": goal, "goal_met": bool(out.get("p99_step_ms", 1e9) < goal), "dtype": args.dtype,
                 "steps_timed": args.steps, "load_average_1min": round(os.getloadavg()[0], 2)})

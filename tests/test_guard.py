@@ -459,3 +459,20 @@ def test_search_azimuth_matches_the_camera_model():
         c = jnp.stack([jnp.sum(xn * w), jnp.sum(yn * w)]) / jnp.sum(w)
         ref = float(vicg.target_azimuth(kin.camera_pose(jnp.asarray(x), geom)[:3, :3], c))
         assert abs(guard.wrap(guard.target_azimuth(CFG, x, s, vis) - ref)) < 1e-9
+
+
+@pytest.mark.parametrize("use_function", [False, True], ids=["parameter-path", "serialized-function"])
+def test_guard_interventions_do_not_recompile(rig, use_function):
+    """Replacing state leaves (has_prev, u_last, plan_ok) on a guard intervention must not change
+    the jitted call's signature: one compile, else the first intervention stalls the loop for
+    seconds (seen with the serialized function before its arguments were made uniform)."""
+    _, clean = rig
+    oc = export.OnlineController.load("checkpoints/paper_sim", use_function=use_function, dtype="float64")
+    for k in range(8):
+        obs = dict(clean)
+        if k in (3, 4):
+            obs["pixels"] = None
+        oc.step(timestamp=0.05 * k, **obs)
+    assert oc.status.ok
+    jitted = oc._call if use_function else oc._jit_step
+    assert jitted._cache_size() == 1
