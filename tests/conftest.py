@@ -19,3 +19,17 @@ try:
     settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 except ImportError:  # hypothesis is a test extra; tests that need it import it themselves
     pass
+
+
+try:
+    import pytest
+
+    @pytest.fixture(autouse=True, scope="module")
+    def _free_compiled_programs():
+        """Drop jit caches after each test module: the whole suite in one process otherwise keeps
+        every compiled program alive (hundreds of MPC/QP executables), and a full run crashed once
+        inside an XLA compile late in the suite."""
+        yield
+        jax.clear_caches()
+except ImportError:
+    pass
