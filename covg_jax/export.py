@@ -29,8 +29,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import os
-import shutil
 import time
 import warnings
 from pathlib import Path
@@ -41,7 +39,7 @@ import numpy as np
 
 from . import __version__, adp, controller as ctl, guard, lidar as lidar_mod
 from .config import Config, config_from_dict, config_to_dict
-from .fsutil import swap_into_place
+from .fsutil import atomic_folder
 
 FORMAT_VERSION = 1
 PARAM_NAMES = ("rbf.centres", "rbf.log_widths", "rbf.weights", "rbf.bias", "critic.L_risk", "critic.L_safe")
@@ -180,12 +178,7 @@ def write_bundle(path: str | Path, cfg: Config, params: ctl.ControllerParams, dt
         "source": source or {},
         "functions": {},
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
+    with atomic_folder(path, "tmp") as tmp:
         np.savez(tmp / "params.npz", **arrays)
         for d in dtypes if with_function else ():
             blob, sig = serialize_step(cfg, jnp.float64 if d == "float64" else jnp.float32)
@@ -194,10 +187,6 @@ def write_bundle(path: str | Path, cfg: Config, params: ctl.ControllerParams, dt
             man["functions"][d] = {"file": fname, "dtype": d, "sha256": _sha(blob), "signature": sig,
                                    "calling": "f(*param_leaves, *state_leaves, *obs_leaves, s_star, Z_star) -> (u, *state_leaves, kappa, td_delta, qp_status, flags)"}
         (tmp / "manifest.json").write_text(json.dumps(man, indent=1) + "\n")
-        swap_into_place(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return path
 
 

@@ -1,7 +1,8 @@
-"""Atomic replacement of an output folder (sweeps, bundles)."""
+"""Atomic replacement of an output folder (sweeps, robustness outputs, bundles)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 from pathlib import Path
@@ -17,3 +18,21 @@ def swap_into_place(tmp: Path, dest: Path) -> None:
         shutil.rmtree(old)
     else:
         tmp.rename(dest)
+
+
+@contextlib.contextmanager
+def atomic_folder(dest: Path, tag: str = "partial"):
+    """Yield a fresh hidden folder beside ``dest`` to write into; on success it replaces ``dest``
+    (:func:`swap_into_place`), on any exception it is deleted and ``dest`` is left as it was."""
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.parent / f".{dest.name}.{tag}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        yield tmp
+        swap_into_place(tmp, dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

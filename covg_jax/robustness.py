@@ -9,7 +9,7 @@ fault-free cell (level 0) is shared by all kinds. Everything of one method is on
 over cells x scenes with one ``faults.FaultParams`` per episode, so each method compiles once.
 
 Outputs (``--out``, default ``out/robustness``), written to a partial folder and moved into place
-at the end (``fsutil.swap_into_place``):
+at the end (``fsutil.atomic_folder``):
 
 * ``per_episode.csv``: one row per method, cell and scene (outcomes and metrics of ``sim``);
 * ``results.csv`` / ``results.json``: per method and cell the success, collision, stall, lost and
@@ -26,8 +26,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
-import shutil
 import time
 from pathlib import Path
 
@@ -38,7 +36,7 @@ import numpy as np
 from . import controllers, sim, sweep
 from . import faults as flt
 from .config import Config, RobustnessConfig, replace
-from .fsutil import swap_into_place
+from .fsutil import atomic_folder
 from .reproduce import RANDOM_OVERRIDES, markdown_table, wilson
 
 RATES = ("success", "collision", "stall", "lost", "reached_goal")
@@ -306,13 +304,7 @@ def run_robustness(cfg: Config, out_dir: str | Path | None = "out/robustness", r
     summary = {"settings": settings, "timing": {"methods": timing, "total_s": wall}, "methods": results}
     if out_dir is None:
         return summary
-    out = Path(out_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    partial = out.parent / f".{out.name}.partial-{os.getpid()}"
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir()
-    try:
+    with atomic_folder(out_dir) as partial:
         write_episodes(partial / "per_episode.csv", cell_list, per_method, rc.scenes, rc)
         write_results_csv(partial / "results.csv", results)
         md = tables(rc, results)
@@ -322,10 +314,6 @@ def run_robustness(cfg: Config, out_dir: str | Path | None = "out/robustness", r
         summary["timing"]["total_s"] = time.perf_counter() - t_start
         (partial / "results.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
         (partial / "report.md").write_text(report(summary, md, [p.name for p in figs]))
-        swap_into_place(partial, out)
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
     return summary
 
 

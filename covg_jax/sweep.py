@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import shutil
 import time
 from pathlib import Path
 
@@ -23,7 +21,7 @@ import numpy as np
 from . import controller as ctl
 from . import controllers, sim
 from .config import Config, ConfigError
-from .fsutil import swap_into_place
+from .fsutil import atomic_folder
 from .scene import Scene, point_gimbal, scene_from_config
 from .scene_sampler import sample_scenes
 
@@ -167,13 +165,7 @@ def run_sweep(
     summary["params"] = params_source
     if out_dir is None:
         return summary
-    out = Path(out_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    partial = out.parent / f".{out.name}.partial-{os.getpid()}"
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir()
-    try:
+    with atomic_folder(out_dir) as partial:
         write_csv(partial / "per_scene.csv", metrics)
         k = min(plot_episodes, scenes)
         if k > 0:
@@ -184,8 +176,4 @@ def run_sweep(
             plots.sweep_figures(cfg, sub, trajs, metrics, partial, shared_obstacles=fixed)
         summary["wall_s"] = time.perf_counter() - t_start
         (partial / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        swap_into_place(partial, out)
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
     return summary
