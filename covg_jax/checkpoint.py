@@ -92,6 +92,12 @@ class Checkpointer:
             self._mgr.close()
             self._mgr = None
 
+    def __enter__(self) -> "Checkpointer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def save(self, step: int, state, extra: dict | None = None) -> Path:
         """Write ``state`` as checkpoint ``step`` (blocking, atomic); prune to the last ``keep``."""
         ocp = _ocp()

@@ -195,13 +195,9 @@ def compare_runs(a: Path, b: Path) -> dict:
                            "bit_identical": len(la) == len(lb) and all(x.dtype == y.dtype and (x == y).all() for x, y in zip(map(_np, la), map(_np, lb)))}
     for stage in tc.stages():
         st: dict = {}
-        ca, cb = Checkpointer(a / stage / "ckpt"), Checkpointer(b / stage / "ckpt")
-        try:
+        with Checkpointer(a / stage / "ckpt") as ca, Checkpointer(b / stage / "ckpt") as cb:
             sa, na, _ = ca.restore_latest(None)
             sb, nb, _ = cb.restore_latest(None)
-        finally:
-            ca.close()
-            cb.close()
         st["checkpoint_steps"] = [int(sa), int(sb)]
         st["checkpoint_leaves"] = [len(na), len(nb)]
         same_names = sorted(na) == sorted(nb)

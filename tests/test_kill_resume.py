@@ -127,13 +127,9 @@ def test_interrupted_around_a_checkpoint_resumes_identically(small, monkeypatch,
     ups = [r["update"] for r in _rows(out / "curves_critic.csv")]
     assert ups == [str(i) for i in range(tc.critic_updates + 1)]  # 0 (validation at the start), 1..6 once each
     # the whole newest checkpoint (optimizer state, target critic, key, step) equals the uninterrupted one
-    ca, cb = Checkpointer(d / "ref" / "critic" / "ckpt"), Checkpointer(out / "critic" / "ckpt")
-    try:
+    with Checkpointer(d / "ref" / "critic" / "ckpt") as ca, Checkpointer(out / "critic" / "ckpt") as cb:
         sa, na, _ = ca.restore_latest(None)
         sb, nb, _ = cb.restore_latest(None)
-    finally:
-        ca.close()
-        cb.close()
     assert sa == sb == tc.critic_updates and sorted(na) == sorted(nb)
     assert all(na[k].dtype == nb[k].dtype and np.array_equal(na[k], nb[k]) for k in na)
 
