@@ -401,7 +401,7 @@ def default_params(cfg: Config, dtype=jnp.float32, directory: str | Path | None 
 # --------------------------------------------------------------------------------------------
 
 
-def scan_from_ranges(cfg: Config, ranges, dtype=np.float64) -> lidar_mod.LidarScan:
+def scan_from_ranges(cfg: Config, ranges, dtype=np.float64, angles=None) -> lidar_mod.LidarScan:
     """A ``LidarScan`` from ranges on the configured beams (``lidar.fov_deg``, ``num_beams``, the
     beam order of ``lidar.beam_angles``: a ROS LaserScan with the same angle_min / increment).
     Ranges >= ``max_range``, NaN or inf are no-hit beams."""
@@ -409,7 +409,9 @@ def scan_from_ranges(cfg: Config, ranges, dtype=np.float64) -> lidar_mod.LidarSc
     r = np.asarray(ranges, dtype).reshape(-1)
     if r.shape[0] != L.num_beams:
         raise ValueError(f"lidar_ranges: {r.shape[0]} beams, the config has lidar.num_beams = {L.num_beams}")
-    ang = np.asarray(lidar_mod.beam_angles(L, jnp.dtype(dtype).type), dtype)  # the simulator's beams, same dtype
+    if angles is None:  # the simulator's beams, same dtype (``angles``: these, precomputed)
+        angles = np.asarray(lidar_mod.beam_angles(L, jnp.dtype(dtype).type), dtype)
+    ang = angles
     hit = np.isfinite(r) & (r < L.max_range) & (r >= 0)
     r = np.where(hit, r, L.max_range).astype(dtype)
     pts = np.stack([L.offset_x + r * np.cos(ang), r * np.sin(ang)], axis=-1).astype(dtype)
@@ -467,7 +469,10 @@ class OnlineController:
             g = dataclasses.replace(g, max_gap_steps=float(max_gap_steps))
         self.guard = g
         self.max_gap = g.max_gap_steps * cfg.sim.dt
-        self._beam_angles = np.asarray(lidar_mod.beam_angles(cfg.lidar, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32), np.float64)
+        # beam angles once (not an eager linspace per step): in the controller dtype for the scan,
+        # as float64 for the guard's geometry
+        self._scan_angles = np.asarray(lidar_mod.beam_angles(cfg.lidar, self.dtype.type), self.np_dtype)
+        self._beam_angles = self._scan_angles.astype(np.float64)
         a = cfg.controller.adp
         self._learns = bool(a.enabled and a.alpha_td > 0)
         if s_star is None or Z_star is None:
@@ -557,7 +562,7 @@ class OnlineController:
     def _observation(self, clean: guard.CleanObservation) -> ctl.Observation:
         """The core step's observation; numpy leaves (the jitted call transfers them at once)."""
         dt = self.np_dtype
-        scan = scan_from_ranges(self.cfg, clean.ranges, dt)
+        scan = scan_from_ranges(self.cfg, clean.ranges, dt, self._scan_angles)
         state = np.concatenate([clean.base_pose, clean.gimbal]).astype(dt)
         return ctl.Observation(s=clean.s.astype(dt), visible=clean.visible, lidar=scan, state=state)
 
