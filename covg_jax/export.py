@@ -590,11 +590,10 @@ class OnlineController:
         if lidar_ranges is not None and lidar_points is not None:
             raise guard.ObservationError("lidar: give one of lidar_ranges (per beam) or lidar_points (P, 2), not both")
         if lidar_points is not None:
-            pts = guard._floats(lidar_points, "lidar_points", None)
+            pts = guard.as_floats(lidar_points, "lidar_points", None)
             if pts.shape[0] % 2:
                 raise guard.ObservationError(f"lidar_points: expected (P, 2) coordinates, got shape {np.shape(lidar_points)}")
-            lidar_ranges = ranges_from_points(cfg, pts.reshape(-1, 2), np.float64)
-            lidar_ranges = np.where(lidar_ranges >= cfg.lidar.max_range, np.inf, lidar_ranges)
+            lidar_ranges = ranges_from_points(cfg, pts.reshape(-1, 2), np.float64)  # max_range = no hit
         clean = guard.check_observation(cfg, g, pixels, gimbal, base_pose, lidar_ranges, visible,
                                         self._last_gimbal, self._last_pose, self._beam_angles)
         reasons, detail = list(clean.reasons), clean.detail

@@ -136,7 +136,7 @@ def level_of(reasons) -> str:
     return lv
 
 
-def _floats(value, name: str, n: int | None, allow_none: bool = False) -> np.ndarray | None:
+def as_floats(value, name: str, n: int | None, allow_none: bool = False) -> np.ndarray | None:
     if value is None:
         if allow_none:
             return None
@@ -172,7 +172,7 @@ def check_observation(cfg: Config, g: GuardSettings, pixels, gimbal, base_pose, 
     reasons: list[str] = []
     detail: dict = {}
     # --- pixels and mask
-    s = _floats(pixels, "pixels", 8, allow_none=True)
+    s = as_floats(pixels, "pixels", 8, allow_none=True)
     s = np.full(8, np.nan) if s is None else s.copy()
     if visible is None:
         vis = np.ones(4, bool)
@@ -202,8 +202,8 @@ def check_observation(cfg: Config, g: GuardSettings, pixels, gimbal, base_pose, 
     if vis.sum() < g.min_features:
         reasons.append("target_lost")
     # --- gimbal and odometry
-    gm = _floats(gimbal, "gimbal", 2)
-    bp = _floats(base_pose, "base_pose", 3)
+    gm = as_floats(gimbal, "gimbal", 2)
+    bp = as_floats(base_pose, "base_pose", 3)
     R = cfg.robot
     if not np.all(np.isfinite(gm)):
         reasons.append("gimbal_nonfinite")
@@ -225,7 +225,7 @@ def check_observation(cfg: Config, g: GuardSettings, pixels, gimbal, base_pose, 
         r = np.full(L.num_beams, np.inf)
         lidar_ok = False
     else:
-        r = _floats(lidar_ranges, "lidar_ranges", None)
+        r = as_floats(lidar_ranges, "lidar_ranges", None)
         if r.shape[0] == 0:
             reasons.append("lidar_empty")
             lidar_ok = False
