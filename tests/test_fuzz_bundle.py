@@ -231,7 +231,7 @@ def mutate_manifest_field(data, d: Path, base: str) -> tuple[bool, bool]:
         else:
             m["arrays"][n][sub] = data.draw(JSON_VALUES, label=sub)
     elif field == "content_sha256":
-        h = m["content_sha256"] if isinstance(m["content_sha256"], str) and m["content_sha256"] else "0" * 64  # a 2nd mutation
+        h = m["content_sha256"] if isinstance(m.get("content_sha256"), str) and m["content_sha256"] else "0" * 64  # a 2nd mutation
         m["content_sha256"] = data.draw(st.one_of(JSON_VALUES, st.just(h[:-1] + ("0" if h[-1] != "0" else "1")), st.just(h.upper()), st.just(h[:32])), label="hash")
     elif field == "config_sha256":
         m["config_sha256"] = data.draw(st.one_of(JSON_VALUES, st.just("0" * 64)), label="config hash")
