@@ -376,6 +376,32 @@ class MPCHCConfig:
 
 
 @dataclass(frozen=True)
+class OracleConfig:
+    """Privileged reference controller (baselines/oracle.py, planning.py): told the obstacle map and
+    the goal base pose; plans a shortest path for the footprint inflated to r_f and follows it."""
+
+    grid_resolution: float = _f(0.1, gt=0.0)  # m per cell of the planning grid
+    grid_margin: float = _f(2.0, ge=0.0)  # m of free space around the start/goal box
+    grid_cells: int = _f(160, ge=8)  # cells per side (static); the grid is grid_cells x grid_cells
+    inflation: float = _f(0.05, ge=0.0)  # extra clearance beyond r_f for planning (m)
+    lookahead: float = _f(0.6, gt=0.0)  # m along the path to the carrot point
+    gain_heading: float = _f(2.5, gt=0.0)  # omega = gain_heading * heading error (1/s)
+    gain_speed: float = _f(1.0, gt=0.0)  # v = min(v_max, gain_speed * distance to goal) (1/s)
+    goal_tolerance: float = _f(0.03, gt=0.0)  # m: within this the base stops and only the gimbal servos
+
+
+@dataclass(frozen=True)
+class MPPIConfig:
+    """Sampling-based MPC peer (Model Predictive Path Integral, baselines/mppi.py)."""
+
+    num_samples: int = _f(256, ge=1)  # K sampled input sequences per step
+    horizon: int = _f(30, ge=1)  # prediction steps
+    dt: float = _f(0.1, gt=0.0)  # prediction step (s); horizon * dt seconds of prediction
+    temperature: float = _f(0.1, gt=0.0)  # lambda of the exponential weights
+    noise_std: tuple[float, float, float, float] = _f((0.3, 0.6, 0.5, 0.5), length=4, ge=0.0)
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """CoVG-MPC weights (eq. 11-42); names follow the paper."""
 
@@ -402,6 +428,8 @@ class ControllerConfig:
     ibvs: IBVSConfig = IBVSConfig()
     ppc: PPCConfig = PPCConfig()
     mpc_hc: MPCHCConfig = MPCHCConfig()
+    oracle: OracleConfig = OracleConfig()
+    mppi: MPPIConfig = MPPIConfig()
 
 
 @dataclass(frozen=True)

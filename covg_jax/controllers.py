@@ -29,9 +29,10 @@ from .config import Config, ConfigError, replace
 
 @dataclass(frozen=True)
 class Method:
-    policy: str  # covg | ibvs | ppc | mpc_hc
+    policy: str  # covg | ibvs | ppc | mpc_hc | oracle | mppi
     overrides: tuple[tuple[str, object], ...] = ()
     label: str = ""
+    privileged: bool = False  # init takes ``scene=`` (the obstacle map and goal pose): a reference, not a method
 
 
 METHODS: dict[str, Method] = {
@@ -47,10 +48,13 @@ METHODS: dict[str, Method] = {
         (("controller.q_theta", 0.0), ("controller.corridor_speed_limit", False), ("controller.adp.enabled", False)),
         "MPC-HC",
     ),
+    "oracle": Method("oracle", (), "oracle (privileged)", privileged=True),
+    "mppi": Method("mppi", (), "MPPI"),
 }
 
 NAMES = tuple(METHODS)
-BASELINES = ("ibvs", "ibvs_depth_est", "ppc_ibvs", "mpc_hc")
+BASELINES = ("ibvs", "ibvs_depth_est", "ppc_ibvs", "mpc_hc", "mppi")
+REFERENCES = ("oracle",)
 ABLATIONS = ("covg_no_projection", "covg_no_vicg", "covg_no_adp")
 
 
@@ -73,6 +77,11 @@ def configure(cfg: Config, name: str | None = None) -> Config:
     return replace(cfg, **over)
 
 
+def privileged(cfg: Config) -> bool:
+    """Whether the controller ``cfg.controller.name`` is told the scene (its init takes ``scene=``)."""
+    return method(cfg.controller.name).privileged
+
+
 def policy(cfg: Config) -> tuple[Callable, Callable]:
     """``(init, step)`` of the controller ``cfg.controller.name`` (configure the config first)."""
     kind = method(cfg.controller.name).policy
@@ -84,6 +93,10 @@ def policy(cfg: Config) -> tuple[Callable, Callable]:
         from .baselines import ibvs as mod
     elif kind == "ppc":
         from .baselines import ppc as mod
+    elif kind == "oracle":
+        from .baselines import oracle as mod
+    elif kind == "mppi":
+        from .baselines import mppi as mod
     else:
         from .baselines import mpc_hc as mod
     return mod.init, mod.step

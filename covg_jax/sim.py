@@ -208,7 +208,7 @@ def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array
     x0 = scene.start_state
     keys = jax.random.split(key, steps + 1)
     obs0, proj0 = sense(cfg, scene, x0, jnp.zeros((), dtype), keys[0], faults)
-    c0 = init_fn(cfg, params, obs0, dtype)
+    c0 = init_fn(cfg, params, obs0, dtype, scene=scene) if controllers.privileged(cfg) else init_fn(cfg, params, obs0, dtype)
     ctl_scene = scene
     extra0 = ()
     if faults is not None:
