@@ -101,7 +101,7 @@ def _cmd_run(args) -> int:
     params, source = resolve_params(cfg, "untrained" if args.untrained else None, dtype)
     traj, m = sim.rollout(cfg, params, scene, jax.random.PRNGKey(args.seed))
     paths = plots.run_figures(cfg, scene, traj, args.out)
-    outcome = next((o for o in ("collision", "lost", "stall", "success") if bool(getattr(m, o))), "time-out")
+    outcome = sim.REASONS[int(m.reason)]
     print(json.dumps({
         "controller": cfg.controller.name, "params": source, "outcome": outcome, "steps": int(m.steps),
         "final_error_px": float(m.final_error_px), "rmse_px": float(m.rmse_px),

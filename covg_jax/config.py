@@ -392,13 +392,32 @@ class OracleConfig:
 
 @dataclass(frozen=True)
 class MPPIConfig:
-    """Sampling-based MPC peer (Model Predictive Path Integral, baselines/mppi.py)."""
+    """Sampling-based MPC peer (Model Predictive Path Integral, baselines/mppi.py, docs/mppi.md).
 
-    num_samples: int = _f(256, ge=1)  # K sampled input sequences per step
+    Costs are in scaled units: feature errors e / ``controller.pixel_scale``, distances in m,
+    inputs in SI units; stage terms are summed over the horizon and multiplied by ``dt``."""
+
+    num_samples: int = _f(256, ge=2)  # K sampled input sequences per step (sample 0: the shifted plan, 1: brake)
     horizon: int = _f(30, ge=1)  # prediction steps
     dt: float = _f(0.1, gt=0.0)  # prediction step (s); horizon * dt seconds of prediction
-    temperature: float = _f(0.1, gt=0.0)  # lambda of the exponential weights
+    temperature: float = _f(0.1, gt=0.0)  # lambda of the exponential weights exp(-(J - J_min) / lambda)
     noise_std: tuple[float, float, float, float] = _f((0.3, 0.6, 0.5, 0.5), length=4, ge=0.0)
+    noise_correlation: float = _f(0.0, ge=0.0, lt=1.0)  # AR(1) coefficient of the noise along the horizon
+    seed: int = _f(0, ge=0)  # PRNG key of the sampler, folded with the step count
+    # obstacles: the nearest lidar hit in each of num_points sectors, fixed in the world
+    num_points: int = _f(36, ge=1)
+    max_point_range: float = _f(4.0, gt=0.0)  # hits farther than this are ignored (m)
+    # cost weights
+    w_feature: float = _f(1.0, ge=0.0)  # stage ||e~||^2 per second
+    w_terminal: float = _f(1.0, ge=0.0)  # terminal ||e~_H||^2
+    w_fov: float = _f(10.0, ge=0.0)  # stage squared FOV-box overshoot (scaled px) per second
+    w_fov_count: float = _f(1.0, ge=0.0)  # per feature outside the FOV box, per second
+    w_behind: float = _f(10.0, ge=0.0)  # per feature behind the camera, per second
+    w_collision: float = _f(1.0e4, ge=0.0)  # per predicted step with the footprint centre within r_f of a point
+    w_obstacle: float = _f(5.0, ge=0.0)  # smooth repulsion relu(margin - (d - r_f))^2 / margin^2 per second
+    obstacle_margin: float = _f(0.4, gt=0.0)  # m beyond r_f where the repulsion acts
+    r: tuple[float, float, float, float] = _f((0.02, 0.02, 0.01, 0.01), length=4, ge=0.0)  # effort u^T R u per second
+    s: tuple[float, float, float, float] = _f((0.1, 0.05, 0.02, 0.02), length=4, ge=0.0)  # smoothness (du/dt)^T S (du/dt) dt^2 ... per step
 
 
 @dataclass(frozen=True)
@@ -442,6 +461,8 @@ class SimConfig:
     success_hold: float = _f(1.0, ge=0.0)  # ... held this long (s) ends the episode as a success
     stall_time: float = _f(5.0, gt=0.0)  # base slower than stall_speed this long (s), error above success_px
     stall_speed: float = _f(0.02, ge=0.0)  # m/s
+    spin_omega: float = _f(0.1, ge=0.0)  # rad/s: a stall with |omega| >= this for most of its window is a "spin"
+    blocked_distance: float = _f(0.3, ge=0.0)  # m: a stall with the forward corridor margin m_c <= this is "stall_blocked"
     lost_time: float = _f(1.0, gt=0.0)  # a feature outside the image this long (s): target lost
     goal_radius: float = _f(1.0, gt=0.0)  # "target region": base within this distance (m) of the desired pose at the end
     end_on_success: bool = True  # False: keep tracking after success (moving targets)

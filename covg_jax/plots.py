@@ -286,3 +286,53 @@ def run_figures(cfg: Config, scene: Scene, traj, out_dir: str | Path) -> list[Pa
     fig.savefig(paths[-1], dpi=100)
     plt.close(fig)
     return paths
+
+
+def worst_episodes(cfg: Config, scenes: Scene, trajs, titles: list[str], out: str | Path,
+                   header: str = "") -> Path:
+    """worst_episodes.png: one top-down panel per episode of ``scenes``/``trajs`` (the worst ones,
+    chosen by ``scoring.worst_indices``): obstacles, the path, the final footprint and r_f circle,
+    the lidar hits at the last step, the heading reference theta_ref (dashed purple arrow), the
+    goal and the target; ``titles[i]`` (reason, errors) above each panel."""
+    out = Path(out)
+    k = len(titles)
+    cols = min(4, max(k, 1))
+    rows = max(1, int(np.ceil(k / cols)))
+    fig, grid = plt.subplots(rows, cols, figsize=(4.0 * cols, 3.8 * rows), squeeze=False)
+    axes = list(grid.ravel())
+    for j in range(k, len(axes)):
+        axes[j].axis("off")
+    for i in range(k):
+        sc, tr = _tree_index(scenes, i), _tree_index(trajs, i)
+        ax = axes[i]
+        draw_obstacles(ax, sc)
+        n = _active_len(tr)
+        X = np.asarray(tr.states)[:n]
+        ax.plot(X[:, 0], X[:, 1], lw=1.2, color="tab:blue")
+        ax.plot(X[0, 0], X[0, 1], "o", color="k", ms=3)
+        xe = X[-1]
+        draw_robot(ax, cfg, xe)
+        draw_lidar(ax, xe, lidar.scan(sc, np.asarray(xe[:3]), cfg.lidar, None), every=1000)
+        last = max(n - 2, 0)
+        th_ref = float(np.asarray(tr.info.theta_ref)[last])
+        if np.isfinite(th_ref):
+            L = 0.9
+            ax.annotate("", (xe[0] + L * np.cos(th_ref), xe[1] + L * np.sin(th_ref)), (xe[0], xe[1]),
+                        arrowprops=dict(arrowstyle="->", color="tab:purple", lw=1.3, ls="--"))
+        P = np.asarray(tr.target)[min(n - 1, len(np.asarray(tr.target)) - 1)]
+        ax.plot(P[0], P[1], "s", color="tab:red", ms=3)
+        g = np.asarray(sc.desired_state)
+        ax.plot(g[0], g[1], "*", color="tab:purple", ms=9)
+        pts = np.concatenate([X[:, :2], g[None, :2], np.asarray(sc.target_points)[:2].T])
+        lo, hi = pts.min(0) - 1.0, pts.max(0) + 1.0
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+        ax.set_title(titles[i], fontsize=8)
+    fig.suptitle(header or f"{cfg.controller.name}: worst episodes (failures first; purple dashed: heading reference)",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

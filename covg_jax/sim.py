@@ -18,6 +18,15 @@ keeps a frozen state (the plant and the controller stop updating, inputs are zer
   error is above ``sim.success_px`` (paper A's "gimbal-only" local minimum);
 * otherwise the episode runs out of time.
 
+Every episode ends with exactly one failure reason (:data:`REASONS`, ``EpisodeMetrics.reason``):
+``success``; ``collision``; ``lost``; a stall split four ways by the state it ends in: ``spin``
+(|omega| >= ``sim.spin_omega`` for at least half of the stall window: turning in place),
+``stall_near_goal`` (base within ``sim.goal_radius`` of the goal), ``stall_blocked`` (the
+noise-free forward corridor margin m_c of eq. 10 at the final pose is <= ``sim.blocked_distance``:
+an obstacle within r_f + that distance ahead of the footprint), ``stall_open`` (any other stall);
+``timeout`` (time ran out with none of these). Precedence when two events fall on one step:
+collision, lost, success, spin/stall.
+
 The plant is the same kinematic model the controller uses (eq. 8 with input saturation); the target
 moves as ``scene.target_points_at(t)``.
 
@@ -43,6 +52,8 @@ from .config import Config
 from .scene import Scene, target_points_at
 
 OUTCOMES = ("running", "success", "collision", "stall", "lost")
+REASONS = ("success", "collision", "lost", "stall_near_goal", "stall_blocked", "stall_open", "spin", "timeout")
+REASON_CODE = {r: i for i, r in enumerate(REASONS)}
 
 
 @struct.dataclass
@@ -71,6 +82,8 @@ class Events:
     stall_run: Array
     lost_run: Array
     t_success: Array  # first time (s) success was declared, inf if never
+    spin_run: Array  # steps of the current stall run with |omega| >= sim.spin_omega
+    spin: Array  # the stall that ended the episode was a spin
 
 
 @struct.dataclass
@@ -94,6 +107,8 @@ class EpisodeMetrics:
     path_length_m: Array
     control_effort: Array  # sum_k ||u_k||^2 dt
     valid: Array  # scene was a valid draw
+    reason: Array  # int: index into REASONS, the one reason the episode ended
+    final_corridor_m: Array  # noise-free forward corridor margin m_c (eq. 10) at the final pose (m)
     rms_px_t: Array  # (T,) RMS pixel error after each step (held after the episode ended)
 
 
@@ -161,13 +176,18 @@ def _steps(cfg: Config, seconds: float) -> int:
     return max(1, int(math.ceil(seconds / cfg.sim.dt - 1e-9)))
 
 
-def update_events(cfg: Config, ev: Events, t: Array, err: Array, speed: Array, all_visible: Array, clearance: Array) -> Events:
-    """Advance the event masks by one step (only while the episode runs)."""
+def update_events(cfg: Config, ev: Events, t: Array, err: Array, speed: Array, all_visible: Array, clearance: Array,
+                  turn_rate: Array | None = None) -> Events:
+    """Advance the event masks by one step (only while the episode runs). ``turn_rate``: |omega|
+    applied on the step (for the spin reason; 0 when not given)."""
     sc = cfg.sim
     run = ~ev.done
     good = err <= sc.success_px
     success_run = jnp.where(good, ev.success_run + 1, 0)
-    stall_run = jnp.where((speed < sc.stall_speed) & ~good, ev.stall_run + 1, 0)
+    slow = (speed < sc.stall_speed) & ~good
+    stall_run = jnp.where(slow, ev.stall_run + 1, 0)
+    turning = jnp.zeros((), bool) if turn_rate is None else turn_rate >= sc.spin_omega
+    spin_run = jnp.where(slow, ev.spin_run + turning.astype(ev.spin_run.dtype), 0)
     lost_run = jnp.where(all_visible, 0, ev.lost_run + 1)
     succ_now = success_run >= _steps(cfg, sc.success_hold) if sc.success_hold > 0 else good
     collision = clearance < 0
@@ -177,17 +197,41 @@ def update_events(cfg: Config, ev: Events, t: Array, err: Array, speed: Array, a
     t_success = jnp.where(run & succ_now & ~ev.success, t, ev.t_success)
     ended = collision | lost | stall | (succ_now & sc.end_on_success)
     keep = lambda new, old: jnp.where(run, new, old)  # noqa: E731
+    new_stall = run & stall & ~collision
     return Events(
         done=ev.done | (run & ended),
         success=new_success,
         collision=ev.collision | (run & collision),
-        stall=ev.stall | (run & stall & ~collision),
+        stall=ev.stall | new_stall,
         lost=ev.lost | (run & lost & ~collision),
         success_run=keep(success_run, ev.success_run),
         stall_run=keep(stall_run, ev.stall_run),
         lost_run=keep(lost_run, ev.lost_run),
         t_success=t_success,
+        spin_run=keep(spin_run, ev.spin_run),
+        spin=ev.spin | (new_stall & (2 * spin_run >= stall_run)),
     )
+
+
+def initial_events(valid: Array = True, dtype=jnp.float32) -> Events:
+    """The events at t = 0 (an invalid scene starts done)."""
+    zero_i = jnp.zeros((), jnp.int32)
+    false = jnp.asarray(False)
+    return Events(done=~jnp.asarray(valid), success=false, collision=false, stall=false, lost=false, success_run=zero_i,
+                  stall_run=zero_i, lost_run=zero_i, t_success=jnp.asarray(jnp.inf, dtype), spin_run=zero_i, spin=false)
+
+
+def end_reason(ev: Events, near_goal: Array, corridor_margin: Array, blocked_distance: float) -> Array:
+    """The one reason (index into :data:`REASONS`) an episode with final events ``ev`` ended
+    (precedence: collision, lost, success, then the stall kinds, else timeout)."""
+    c = REASON_CODE
+    stall_kind = jnp.where(ev.spin, c["spin"], jnp.where(near_goal, c["stall_near_goal"],
+                           jnp.where(corridor_margin <= blocked_distance, c["stall_blocked"], c["stall_open"])))
+    r = jnp.where(ev.stall, stall_kind, c["timeout"])
+    r = jnp.where(ev.success, c["success"], r)
+    r = jnp.where(ev.lost, c["lost"], r)
+    r = jnp.where(ev.collision, c["collision"], r)
+    return r.astype(jnp.int32)
 
 
 def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int, controller_step=None, faults=None):
@@ -218,12 +262,7 @@ def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array
         ctl_scene = scene.replace(Z_star=flt.biased_depth(faults, scene.Z_star))
         extra0 = (flt.init_buffer(dtype),)
         act_keys = jax.random.split(jax.random.fold_in(key, flt.ACTUATOR_STREAM), steps)
-    zero_i = jnp.zeros((), jnp.int32)
-    ev0 = Events(
-        done=~scene.valid, success=jnp.asarray(False), collision=jnp.asarray(False), stall=jnp.asarray(False),
-        lost=jnp.asarray(False), success_run=zero_i, stall_run=zero_i, lost_run=zero_i,
-        t_success=jnp.asarray(jnp.inf, dtype),
-    )
+    ev0 = initial_events(scene.valid, dtype)
 
     def body(carry, k):
         x, cs, obs, ev = carry[:4]
@@ -244,7 +283,7 @@ def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array
         obs1, proj1 = sense(cfg, scene, x1, t1, keys[k + 1], faults)
         clr = true_clearance(cfg, scene, x1)
         err = rms_px(proj1.s, scene.s_star)
-        ev1 = update_events(cfg, ev, t1, err, jnp.abs(u_applied[0]), jnp.all(proj1.visible), clr)
+        ev1 = update_events(cfg, ev, t1, err, jnp.abs(u_applied[0]), jnp.all(proj1.visible), clr, jnp.abs(u_applied[1]))
         out = (x1, proj1.s, proj1.visible, u, clr, active, info, target_points_at(scene, t1), u_applied)
         return (x1, cs_new, obs1, ev1) + extra1, out
 
@@ -270,6 +309,10 @@ def _metrics(cfg: Config, scene: Scene, head, outs, carry) -> EpisodeMetrics:
 
     goal_xy = scene.desired_state[:2] + target_offset(scene, t_end)[:2]
     goal_dist = jnp.linalg.norm(xs[last, :2] - goal_xy)
+    x_end = jnp.where(jnp.sum(active.astype(jnp.int32)) > 0, xs[last], x0)
+    clr_end = lidar.clearances(lidar.scan(scene, x_end[:3], cfg.lidar, None), cfg.robot.safety_radius,
+                               cfg.lidar.corridor_half_width, cfg.lidar.max_range)
+    reached = goal_dist <= cfg.sim.goal_radius
     return EpisodeMetrics(
         success=ev.success,
         collision=ev.collision,
@@ -284,10 +327,12 @@ def _metrics(cfg: Config, scene: Scene, head, outs, carry) -> EpisodeMetrics:
         final_error_px=jnp.sqrt(err2[last]),
         time_to_success_s=ev.t_success,
         goal_distance_m=goal_dist,
-        reached_goal=goal_dist <= cfg.sim.goal_radius,
+        reached_goal=reached,
         path_length_m=jnp.sum(act * seg),
         control_effort=jnp.sum(act * jnp.sum(us**2, axis=-1)) * dt,
         valid=scene.valid,
+        reason=end_reason(ev, reached, clr_end.m_c, cfg.sim.blocked_distance),
+        final_corridor_m=clr_end.m_c,
         rms_px_t=jnp.sqrt(err2),
     )
 

@@ -28,7 +28,7 @@ from .scene_sampler import sample_scenes
 CSV_FIELDS = (
     "scene", "valid", "success", "collision", "stall", "lost", "steps", "fov_violation_steps", "qp_failures",
     "min_clearance_m", "rmse_px", "final_error_px", "time_to_success_s", "goal_distance_m", "reached_goal", "path_length_m",
-    "control_effort",
+    "control_effort", "reason", "oracle_solvable", "oracle_length_m", "spl", "final_corridor_m",
 )
 
 
@@ -84,17 +84,49 @@ def summarize(cfg: Config, metrics: sim.EpisodeMetrics, seed: int, timings: dict
     }
 
 
-def write_csv(path: Path, metrics: sim.EpisodeMetrics) -> None:
+def write_csv(path: Path, metrics: sim.EpisodeMetrics, extra: dict | None = None) -> None:
+    """per_scene.csv: one row per scene; ``reason`` as its name (``sim.REASONS``); ``extra`` holds
+    per-scene columns computed outside the episode (oracle reference, SPL); missing ones are blank."""
+    from .scoring import reason_names
+
+    extra = extra or {}
+    reasons = reason_names(metrics.reason)
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(CSV_FIELDS)
-        cols = {f: np.asarray(getattr(metrics, f)) for f in CSV_FIELDS[1:]}
-        for i in range(len(cols["valid"])):
+        n = len(np.asarray(metrics.valid))
+        cols = {}
+        for f in CSV_FIELDS[1:]:
+            if f == "reason":
+                continue
+            if f in extra:
+                cols[f] = np.asarray(extra[f])
+            elif hasattr(metrics, f):
+                cols[f] = np.asarray(getattr(metrics, f))
+        for i in range(n):
             row = [i]
             for f in CSV_FIELDS[1:]:
+                if f == "reason":
+                    row.append(reasons[i])
+                    continue
+                if f not in cols:
+                    row.append("")
+                    continue
                 v = cols[f][i]
                 row.append(int(v) if v.dtype == bool or np.issubdtype(v.dtype, np.integer) else f"{float(v):.6g}")
             w.writerow(row)
+
+
+def episode_title(metrics, i: int, extra: dict | None = None) -> str:
+    """Panel title of episode ``i``: scene, reason, final error, goal distance (and SPL)."""
+    from .scoring import reason_names
+
+    r = reason_names(np.asarray(metrics.reason)[i:i + 1])[0]
+    t = (f"scene {i}: {r}, {float(np.asarray(metrics.final_error_px)[i]):.0f} px, "
+         f"{float(np.asarray(metrics.goal_distance_m)[i]):.2f} m to goal")
+    if extra and "spl" in extra and np.isfinite(extra["spl"][i]):
+        t += f", SPL {float(extra['spl'][i]):.2f}"
+    return t
 
 
 def resolve_params(cfg: Config, params, dtype=jnp.float32):
@@ -126,11 +158,18 @@ def run_sweep(
     progress: bool = True,
     plot_episodes: int = 8,
     params: ctl.ControllerParams | str | None = None,
+    oracle: bool = True,
+    worst: int = 8,
 ) -> dict:
     """Run the sweep; write ``per_scene.csv``, ``summary.json`` and figures to ``out_dir``.
 
     ``params``: None (default) uses the committed trained bundle when its config matches
     (``resolve_params``), ``"untrained"`` the defaults, or given ControllerParams.
+
+    ``oracle``: score against the privileged planner (``scoring``): per-scene oracle solvability,
+    oracle path length and SPL in ``per_scene.csv``, ``mean_spl`` and the oracle counts in
+    ``summary.json``; the reason rates are always there. ``worst``: episodes in
+    ``worst_episodes.png`` (failures first, then the highest final error).
 
     Outputs are written to a hidden partial folder beside ``out_dir`` and moved into place in one
     rename at the end: an interrupted sweep (Ctrl-C, a crash) leaves the previous complete outputs
@@ -163,17 +202,33 @@ def run_sweep(
     timings["wall_s"] = time.perf_counter() - t_start
     summary = summarize(cfg, metrics, seed, timings, mesh.size)
     summary["params"] = params_source
+    from . import scoring
+
+    extra: dict = {}
+    if oracle:
+        solvable, L = scoring.oracle_references(cfg, sc)
+        extra = {"oracle_solvable": solvable, "oracle_length_m": L,
+                 "spl": scoring.spl(metrics.success, metrics.path_length_m, L)}
+        summary.update(scoring.score_summary(metrics, solvable, L))
+    else:
+        summary.update(scoring.reason_rates(metrics.reason, metrics.valid))
     if out_dir is None:
         return summary
     with atomic_folder(out_dir) as partial:
-        write_csv(partial / "per_scene.csv", metrics)
+        write_csv(partial / "per_scene.csv", metrics, extra)
         k = min(plot_episodes, scenes)
-        if k > 0:
-            from . import plots
+        from . import plots
 
+        if k > 0:
             sub = jax.tree_util.tree_map(lambda a: a[:k], sc)
             trajs, _ = jax.vmap(lambda s, kk: sim.rollout(cfg, params, s, kk))(sub, keys[:k])
             plots.sweep_figures(cfg, sub, trajs, metrics, partial, shared_obstacles=fixed)
+        idx = scoring.worst_indices(metrics, worst)
+        if len(idx):
+            sub = jax.tree_util.tree_map(lambda a: a[idx], sc)
+            trajs, _ = jax.vmap(lambda s, kk: sim.rollout(cfg, params, s, kk))(sub, keys[idx])
+            plots.worst_episodes(cfg, sub, trajs, [episode_title(metrics, int(i), extra) for i in idx],
+                                 partial / "worst_episodes.png")
         summary["wall_s"] = time.perf_counter() - t_start
         (partial / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

@@ -55,9 +55,7 @@ def test_success_event_and_time_to_success():
 
 
 def test_update_events_stall_and_lost():
-    ev = sim.Events(done=jnp.asarray(False), success=jnp.asarray(False), collision=jnp.asarray(False),
-                    stall=jnp.asarray(False), lost=jnp.asarray(False), success_run=jnp.asarray(0),
-                    stall_run=jnp.asarray(0), lost_run=jnp.asarray(0), t_success=jnp.asarray(jnp.inf))
+    ev = sim.initial_events()
     for k in range(int(np.ceil(CFG.sim.stall_time / CFG.sim.dt))):
         ev = sim.update_events(CFG, ev, k * CFG.sim.dt, jnp.asarray(50.0), jnp.asarray(0.0), jnp.asarray(True), jnp.asarray(1.0))
     assert bool(ev.stall) and bool(ev.done) and not bool(ev.lost)
