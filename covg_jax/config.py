@@ -377,17 +377,25 @@ class MPCHCConfig:
 
 @dataclass(frozen=True)
 class OracleConfig:
-    """Privileged reference controller (baselines/oracle.py, planning.py): told the obstacle map and
-    the goal base pose; plans a shortest path for the footprint inflated to r_f and follows it."""
+    """Privileged reference controller (baselines/oracle.py, planning.py, docs/oracle.md): told the
+    obstacle map and the goal base pose; plans a shortest path for the footprint inflated to r_f on
+    an eikonal cost-to-go field and follows its descent."""
 
-    grid_resolution: float = _f(0.1, gt=0.0)  # m per cell of the planning grid
+    grid_resolution: float = _f(0.1, gt=0.0)  # m per cell of the planning grid (coarser if the box does not fit)
     grid_margin: float = _f(2.0, ge=0.0)  # m of free space around the start/goal box
-    grid_cells: int = _f(160, ge=8)  # cells per side (static); the grid is grid_cells x grid_cells
+    grid_cells: int = _f(96, ge=8)  # nodes per side (static); the grid is grid_cells x grid_cells
     inflation: float = _f(0.05, ge=0.0)  # extra clearance beyond r_f for planning (m)
-    lookahead: float = _f(0.6, gt=0.0)  # m along the path to the carrot point
+    barrier_weight: float = _f(200.0, ge=0.0)  # slowness 1 + w ((r_plan - d) / (r_plan - r_rob))^2 in the band
+    source_radius: float = _f(1.0, ge=0.0)  # m: free nodes this near the goal start at their exact distance
+    max_iterations: int = _f(1200, ge=4)  # bound on the Jacobi sweeps of the eikonal solver
+    tolerance: float = _f(1.0e-5, gt=0.0)  # m: converged when no node decreases by more
+    trace_step: float = _f(0.5, gt=0.0, le=1.0)  # descent step, in cells
+    lookahead: float = _f(0.6, gt=0.0)  # m along the descent to the carrot point
     gain_heading: float = _f(2.5, gt=0.0)  # omega = gain_heading * heading error (1/s)
+    heading_drive: float = _f(0.6, gt=0.0)  # rad: v scales by 1 - |heading error| / this (0 beyond)
     gain_speed: float = _f(1.0, gt=0.0)  # v = min(v_max, gain_speed * distance to goal) (1/s)
-    goal_tolerance: float = _f(0.03, gt=0.0)  # m: within this the base stops and only the gimbal servos
+    gain_gimbal: float = _f(4.0, gt=0.0)  # pan/tilt rate = feed-forward + gain_gimbal * angle error (1/s)
+    goal_tolerance: float = _f(0.03, gt=0.0)  # m: within this the base stops, turns to the goal heading
 
 
 @dataclass(frozen=True)
@@ -404,6 +412,7 @@ class MPPIConfig:
     noise_std: tuple[float, float, float, float] = _f((0.3, 0.6, 0.5, 0.5), length=4, ge=0.0)
     noise_correlation: float = _f(0.0, ge=0.0, lt=1.0)  # AR(1) coefficient of the noise along the horizon
     seed: int = _f(0, ge=0)  # PRNG key of the sampler, folded with the step count
+    gimbal_gain: float = _f(0.0, ge=0.0)  # ancillary pointing law on the gimbal in the rollouts (1/s); 0: pure MPPI
     # obstacles: the nearest lidar hit in each of num_points sectors, fixed in the world
     num_points: int = _f(36, ge=1)
     max_point_range: float = _f(4.0, gt=0.0)  # hits farther than this are ignored (m)
@@ -418,6 +427,34 @@ class MPPIConfig:
     obstacle_margin: float = _f(0.4, gt=0.0)  # m beyond r_f where the repulsion acts
     r: tuple[float, float, float, float] = _f((0.02, 0.02, 0.01, 0.01), length=4, ge=0.0)  # effort u^T R u per second
     s: tuple[float, float, float, float] = _f((0.1, 0.05, 0.02, 0.02), length=4, ge=0.0)  # smoothness (du/dt)^T S (du/dt) dt^2 ... per step
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    """Heading and speed references of the default CoVG-MPC (guidance.py, goal.py; docs/controller.md).
+    ``mode: vicg`` is paper A's VICG heading (eq. 26-36) with no speed reference (``covg_mpc_paper``)."""
+
+    mode: str = _f("goal", choices=("goal", "vicg"))
+    num_headings: int = _f(72, ge=4)  # candidate world headings over the full circle
+    margin: float = _f(0.05, ge=0.0)  # m added to r_f for the candidates' free distances
+    lookahead: float = _f(3.0, gt=0.0)  # m: free distances are capped here
+    unseen_free: float = _f(0.5, ge=0.0)  # m credited to headings outside the lidar's field of view
+    w_block: float = _f(5.0, ge=0.0)  # m of cost when the way from a candidate's end point to the goal is blocked
+    w_turn: float = _f(0.3, ge=0.0)  # m per rad away from the previous choice (hysteresis)
+    w_fov: float = _f(5.0, ge=0.0)  # m per rad of target bearing beyond the pan reach
+    w_short: float = _f(10.0, ge=0.0)  # m of cost for a candidate freer than min_free
+    min_free: float = _f(0.15, ge=0.0)  # m
+    stop_margin: float = _f(0.05, ge=0.0)  # m kept before the free distance when setting v_ref
+    k_free: float = _f(1.0, gt=0.0)  # v_ref <= k_free (free - stop_margin), 1/s
+    k_goal: float = _f(0.8, gt=0.0)  # v_ref <= k_goal |g - p|, 1/s
+    near_radius: float = _f(1.0, ge=0.0)  # m: go straight for the goal within this, when the way is free
+    arrive_radius: float = _f(0.02, ge=0.0)  # m: the heading is left free within this
+    q_speed: float = _f(2.0, ge=0.0)  # weight of (v_i - v_ref)^2 in the QP
+    base_tracking: float = _f(0.0, ge=0.0, le=1.0)  # base columns of the feature-tracking cost (1: eq. 24 as printed)
+    goal_iterations: int = _f(3, ge=1)  # Gauss-Newton iterations per step (warm start)
+    goal_init_iterations: int = _f(12, ge=1)  # ... from the cold initial guess
+    goal_accept_px: float = _f(5.0, gt=0.0)  # RMS reprojection residual above which the goal estimate is rejected
+    use_goal_depth: bool = True  # the QP's depths from the goal estimate (else depth.py's estimate)
 
 
 @dataclass(frozen=True)
@@ -441,6 +478,7 @@ class ControllerConfig:
     unreliable_weight: float = _f(0.05, gt=0.0, le=1.0)  # W factor of a feature not visible (eq. 12)
     corridor_speed_limit: bool = True  # soft rows from the corridor margin m_c (eq. 10), see mpc.py
     vicg: VICGConfig = VICGConfig()
+    guidance: GuidanceConfig = GuidanceConfig()
     adp: ADPConfig = ADPConfig()
     qp: QPConfig = QPConfig()
     depth: DepthConfig = DepthConfig()

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 from flax import struct
 from jax import Array
 
-from . import adp, allocation, camera, depth, kinematics as kin, lidar, mpc, qp, vicg
+from . import adp, allocation, camera, depth, goal, guidance, kinematics as kin, lidar, mpc, qp, vicg
 from .config import Config
 
 # status bits of info.flags
@@ -80,6 +80,9 @@ class ControllerState:
     cost_prev: Array
     has_prev: Array  # bool
     step: Array  # int32
+    goal_q: Array  # (4,) vision goal estimate (goal.py), virtual state [gx, gy, yaw, phi]
+    goal_have: Array  # bool: goal_q holds an accepted estimate
+    guide_choice: Array  # the guidance's last chosen world heading (hysteresis, guidance.py)
 
 
 @struct.dataclass
@@ -100,6 +103,8 @@ class StepInfo:
     depth: Array
     stage_cost: Array
     plan: Array
+    v_ref: Array  # speed reference of the guidance (0 for VICG and the baselines)
+    goal_xy: Array  # (2,) the base goal the controller steers to (NaN where it has none)
 
 
 def init_params(cfg: Config, dtype=jnp.float32) -> ControllerParams:
@@ -130,6 +135,9 @@ def init_state(cfg: Config, params: ControllerParams, obs: Observation | None = 
         cost_prev=jnp.zeros((), dtype),
         has_prev=jnp.asarray(False),
         step=jnp.zeros((), jnp.int32),
+        goal_q=jnp.zeros(4, dtype),
+        goal_have=jnp.asarray(False),
+        guide_choice=jnp.zeros((), dtype),
     )
 
 
@@ -179,6 +187,9 @@ class Prepared:
     guidance: vicg.VICGOutput
     U_bar: Array
     problem: mpc.QPProblem
+    goal: goal.GoalEstimate
+    guide: guidance.GuidanceOutput
+    goal_xy: Array
 
 
 def prepare(
@@ -249,17 +260,44 @@ def prepare(
     g = vicg.vicg_step(
         scan.points, scan.hit, x[2], theta_t, cstate.delta_filtered, dt, cfg.robot.safety_radius, beam_spacing(cfg), c.vicg, clr.m_c
     )
+    gc = c.guidance
+    if gc.mode == "goal":
+        Zs_goal = Z_star if Z_star is not None else jnp.full((4,), c.depth.z_init, dtype)
+        gest = goal.estimate(cstate.goal_q, cstate.goal_have, x, s, visible, K, geom, s_star, Zs_goal, cfg.camera.min_depth,
+                             gc.goal_iterations, gc.goal_init_iterations, gc.goal_accept_px)
+        have_goal = gest.ok | cstate.goal_have
+        g_xy = goal.base_goal(gest.q, x[2], geom)
+        gd = guidance.guide(gc, x[:3], g_xy, scan.points, scan.hit, theta_t, cstate.guide_choice, cstate.has_prev,
+                            cfg.robot.safety_radius, 0.5 * math.radians(cfg.lidar.fov_deg), cfg.robot.v_max, cfg.robot.pan_max)
+    else:  # paper A as printed: VICG only; the goal fields are carried unchanged
+        z0 = jnp.zeros((), dtype)
+        gest = goal.GoalEstimate(q=cstate.goal_q, residual_px=z0, ok=jnp.asarray(False), Z=Z)
+        have_goal = jnp.asarray(False)
+        g_xy = jnp.full((2,), jnp.nan, dtype)
+        gd = guidance.GuidanceOutput(theta_ref=g.theta_ref, v_ref=z0, heading_weight=jnp.ones((), dtype), free=clr.m_c,
+                                     goal_distance=jnp.asarray(jnp.nan, dtype), direct_free=jnp.asarray(False),
+                                     choice=cstate.guide_choice)
+    use_goal = (gc.mode == "goal") & have_goal
+    theta_ref = jnp.where(use_goal, gd.theta_ref, g.theta_ref)
+    Z_qp = jnp.where(use_goal & gest.ok & gc.use_goal_depth, gest.Z, Z) if gc.mode == "goal" else Z
 
     # 6. QP
     U_bar = jnp.where(cstate.plan_ok, jnp.concatenate([cstate.plan[1:], cstate.plan[-1:]], axis=0), jnp.zeros_like(cstate.plan))
     U_bar = jax.vmap(lambda u: jnp.clip(u, limits.u_min, limits.u_max))(U_bar)
+    goal_terms = {}
+    if gc.mode == "goal":
+        goal_terms = dict(v_ref=gd.v_ref, q_speed=gc.q_speed * use_goal.astype(dtype),
+                          heading_scale=jnp.where(use_goal, gd.heading_weight, 1.0),
+                          base_tracking=gc.base_tracking)
     prob = mpc.assemble(
-        cfg, K, geom, limits, x, s, Z, visible, s_star, g.theta_ref, cstate.u_last, U_bar, P_track, Z_star, corridor_margin=clr.m_c
+        cfg, K, geom, limits, x, s, Z_qp, visible, s_star, theta_ref, cstate.u_last, U_bar, P_track, Z_star, corridor_margin=clr.m_c,
+        **goal_terms,
     )
+    g = g.replace(theta_ref=theta_ref)
     return Prepared(
         x=x, s=s, visible=visible, any_visible=any_visible, state_ok=state_ok, finite_px=finite_px, lidar_bad=lidar_bad,
         depth=est, A0=A0, clearance=clr, margins=m, kappa=kappa, e=e, critic=critic, td_delta=td_delta, guidance=g,
-        U_bar=U_bar, problem=prob,
+        U_bar=U_bar, problem=prob, goal=gest, guide=gd, goal_xy=jnp.where(use_goal, g_xy, jnp.nan),
     )
 
 
@@ -324,6 +362,9 @@ def step(
         cost_prev=stage,
         has_prev=jnp.asarray(True),
         step=cstate.step + 1,
+        goal_q=pre.goal.q,
+        goal_have=cstate.goal_have | pre.goal.ok,
+        guide_choice=pre.guide.choice,
     )
     info = StepInfo(
         qp_status=sol.status,
@@ -342,5 +383,7 @@ def step(
         depth=pre.depth.Z,
         stage_cost=stage,
         plan=plan,
+        v_ref=pre.guide.v_ref if c.guidance.mode == "goal" else jnp.zeros((), dtype),
+        goal_xy=pre.goal_xy,
     )
     return u, new_state, info

@@ -8,7 +8,9 @@ Every controller has the step interface of ``controller.step``::
 so the same harness (``sim``, ``sweep``, ``reproduce``) runs every method. A name is a policy plus
 config overrides:
 
-* ``covg_mpc``: CoVG-MPC, the full method (``controller.py``);
+* ``covg_mpc``: CoVG-MPC, the default: paper A's QP-MPC with the goal-directed guidance of
+  ``goal.py`` / ``guidance.py`` in place of VICG (docs/controller.md);
+* ``covg_mpc_paper``: paper A's method as printed (VICG heading, eq. 26-36; ``guidance.mode: vicg``);
 * ``covg_no_projection``: W_eff with alpha = 1 (no task projection, eq. 25);
 * ``covg_no_vicg``: no VICG heading term (Q_theta = 0, eq. 42);
 * ``covg_no_adp``: fixed terminal matrix (no RBF blend, no TD, eq. 44-47);
@@ -37,6 +39,7 @@ class Method:
 
 METHODS: dict[str, Method] = {
     "covg_mpc": Method("covg", (), "CoVG-MPC"),
+    "covg_mpc_paper": Method("covg", (("controller.guidance.mode", "vicg"),), "CoVG-MPC (paper A as printed)"),
     "covg_no_projection": Method("covg", (("controller.alpha", 1.0),), "CoVG-MPC w/o projection"),
     "covg_no_vicg": Method("covg", (("controller.q_theta", 0.0),), "CoVG-MPC w/o VICG"),
     "covg_no_adp": Method("covg", (("controller.adp.enabled", False),), "CoVG-MPC w/o ADP"),

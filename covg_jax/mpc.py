@@ -137,8 +137,18 @@ def assemble(
     P_track: Array,
     Z_star: Array | None = None,
     corridor_margin: Array | None = None,
+    v_ref: Array | None = None,
+    q_speed: float = 0.0,
+    heading_scale: Array | float = 1.0,
+    base_tracking: float = 1.0,
 ) -> QPProblem:
-    """Build the QP (eq. 41-42) for one control step. ``U_bar`` is (H, 4)."""
+    """Build the QP (eq. 41-42) for one control step. ``U_bar`` is (H, 4).
+
+    Goal-directed terms of the default controller (docs/controller.md, D3): ``q_speed`` weighs
+    (v_i - v_ref)^2; ``heading_scale`` multiplies Q_theta; ``base_tracking`` scales the base
+    columns (v, omega) of the feature-tracking and terminal costs (1: eq. 24 and 38 as printed;
+    0: the features are servoed by the gimbal while the base follows the guidance). The FOV rows
+    always use the full prediction."""
     c = cfg.controller
     Hh = c.horizon
     nU = 4 * Hh
@@ -156,7 +166,9 @@ def assemble(
             return L @ kin.camera_jacobian(x, geom)
 
         A = jax.vmap(variant)(pred.states, pred.s, pred.Z)
-    T = _stack_T(A, dt) / ps  # scaled feature units
+    T_full = _stack_T(A, dt) / ps  # scaled feature units
+    col = jnp.tile(jnp.asarray([base_tracking, base_tracking, 1.0, 1.0], dtype), Hh)
+    T = T_full * col  # the tracking and terminal costs' prediction (base columns scaled)
     Ub = U_bar.reshape(-1)
     e_bar = (pred.s - s_star[None]) / ps  # (H+1, 8)
     # e~_i = e_bar_i + T_i (U - U_bar) = T_i U + (e_bar_i - T_i U_bar)
@@ -174,7 +186,8 @@ def assemble(
 
     # tracking residual r_i = G_i U + h_i, G_i = A~_i E_i + k T_i, h_i = k e_off_i
     E = jnp.eye(nU, dtype=dtype).reshape(Hh, 4, nU)  # E_i selects u_i
-    G = jnp.einsum("ikc,icn->ikn", A_s, E) + c.gain_k * T[:Hh]
+    A_trk = A_s * jnp.asarray([base_tracking, base_tracking, 1.0, 1.0], dtype)
+    G = jnp.einsum("ikc,icn->ikn", A_trk, E) + c.gain_k * T[:Hh]
     h = c.gain_k * e_off[:Hh]
     Q = jnp.einsum("ikn,ikl,ilm->nm", G, W_eff, G)
     g = jnp.einsum("ikn,ikl,il->n", G, W_eff, h)
@@ -183,8 +196,13 @@ def assemble(
     b_theta = jnp.mod(theta_ref - state[2] + jnp.pi, 2 * jnp.pi) - jnp.pi
     lower = jnp.tril(jnp.ones((Hh, Hh), dtype))
     Tth = dt * jnp.einsum("ij,jn->in", lower, E[:, 1, :])  # (H, 4H)
-    Q += c.q_theta * Tth.T @ Tth
-    g += -c.q_theta * Tth.T @ jnp.full((Hh,), b_theta, dtype)
+    q_th = c.q_theta * heading_scale
+    Q += q_th * Tth.T @ Tth
+    g += -q_th * Tth.T @ jnp.full((Hh,), b_theta, dtype)
+    if v_ref is not None:
+        Ev_ = E[:, 0, :]
+        Q += q_speed * Ev_.T @ Ev_
+        g += -q_speed * Ev_.T @ jnp.full((Hh,), v_ref, dtype)
 
     # effort and rate: D U - d0 = [u_0 - u_last, u_1 - u_0, ...]
     Q += jnp.diag(jnp.tile(jnp.asarray(c.r, dtype), Hh))
@@ -223,10 +241,10 @@ def assemble(
     b = cfg.camera.border_px
     smax = jnp.tile(jnp.stack([K.width - b, K.height - b]), 4) / ps
     smin = jnp.tile(jnp.stack([jnp.asarray(b, dtype), jnp.asarray(b, dtype)]), 4) / ps
-    s_off = pred.s[1:] / ps - jnp.einsum("ikn,n->ik", T[1:], Ub)  # (H, 8)
+    s_off = pred.s[1:] / ps - jnp.einsum("ikn,n->ik", T_full[1:], Ub)  # (H, 8)
     feat_on = jnp.repeat(visible, 2)
     sig = jnp.eye(Hh, dtype=dtype)[:, None, :] * jnp.ones((1, 8, 1), dtype)  # (H, 8, H) picks sigma_i
-    Tf = T[1:]  # (H, 8, 4H)
+    Tf = T_full[1:]  # (H, 8, 4H)
     up_C = jnp.concatenate([Tf, -sig], axis=2).reshape(8 * Hh, n)
     up_d = (smax[None] - s_off).reshape(-1)
     lo_C = jnp.concatenate([-Tf, -sig], axis=2).reshape(8 * Hh, n)
@@ -256,7 +274,7 @@ def assemble(
     rows.append((jnp.concatenate([jnp.zeros((Hh, nU), dtype), -jnp.eye(Hh, dtype=dtype)], 1), jnp.zeros(Hh, dtype)))
     C = jnp.concatenate([r[0] for r in rows], axis=0)
     d = jnp.concatenate([r[1] for r in rows], axis=0)
-    return QPProblem(H=Hmat, f=fvec, C=C, d=d, Ts=T * ps, U_bar=Ub, prediction=pred, w_eff0=W_eff[0], P_g0=P_g[0])
+    return QPProblem(H=Hmat, f=fvec, C=C, d=d, Ts=T_full * ps, U_bar=Ub, prediction=pred, w_eff0=W_eff[0], P_g0=P_g[0])
 
 
 def num_rows(horizon: int, corridor_rows: bool = True) -> int:

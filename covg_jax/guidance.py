@@ -1,0 +1,125 @@
+"""Goal-directed guidance from the current lidar scan (no map): the heading and speed references of
+the default CoVG-MPC (docs/controller.md, decision D2). Replaces VICG's heading (eq. 26-36), which
+stays in ``covg_mpc_paper``.
+
+Inputs: the goal base position g (``goal.py``, from vision), the base pose, the scan points in the
+base frame, the target azimuth and the previous choice. For each of ``num_headings`` candidate
+world headings beta_k (the full circle), with u_k its unit vector:
+
+* free distance d_k: how far a disc of radius rho = r_f + ``margin`` moves along u_k before it
+  touches a scan point (the corridor test of eq. 10 in the candidate's direction), capped at
+  ``lookahead``; candidates outside the lidar's field of view get ``unseen_free`` (unknown space,
+  reachable only after turning to look);
+* end point O_k = p + min(d_k, |g - p|) u_k; cost, as in tangent-bug planners,
+
+      J_k = |O_k - p| + |g - O_k| + w_block [segment O_k -> g passes within rho of a scan point]
+            + w_turn |wrap(beta_k - beta_prev)| + w_fov max(0, |wrap(theta_t - beta_k)| - pan_reach)
+            + w_short [d_k < min_free],
+
+  so the direct heading wins whenever the way to the goal is free (J = |g - p|), a blocked heading
+  is never chosen while an unblocked one exists, the side chosen once is kept (hysteresis: the
+  turn term against the previous choice) and headings that would need more pan than the gimbal
+  has (the target out of reach) are avoided.
+
+Outputs: theta_ref = beta_k* and v_ref = min(v_max, k_free (d_k* - stop_margin), k_goal |g - p|),
+reduced by cos^2 of the heading error (0 beyond 90 degrees: turn first). Within ``near_radius`` of
+the goal with the direct way free, theta_ref is the bearing to g and v_ref = k_goal |g - p| cos(alpha),
+the polar go-to-point law of a unicycle; within ``arrive_radius`` the heading is left free.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from flax import struct
+from jax import Array
+
+from .config import GuidanceConfig
+
+
+def wrap(a: Array) -> Array:
+    return jnp.pi - jnp.mod(jnp.pi - a, 2 * jnp.pi)
+
+
+@struct.dataclass
+class GuidanceOutput:
+    theta_ref: Array  # world heading reference
+    v_ref: Array  # forward speed reference (m/s)
+    heading_weight: Array  # 0..1: how much the heading reference counts (0 on arrival)
+    free: Array  # free distance along the chosen heading (m)
+    goal_distance: Array  # |g - p| (m)
+    direct_free: Array  # bool: the straight way to the goal is free
+    choice: Array  # chosen world heading, the next step's hysteresis anchor
+
+
+def free_distances(points_w: Array, hit: Array, p: Array, dirs: Array, rho: float, cap: float) -> Array:
+    """d_k (K,): distance a disc of radius rho centred at p moves along dirs[k] (unit, (K, 2))
+    before touching a point (points_w (B, 2) world, valid where ``hit``), capped at ``cap``."""
+    rel = points_w - p[None]  # (B, 2)
+    t = rel @ dirs.T  # (B, K) along
+    l = rel[:, 0:1] * dirs[None, :, 1] - rel[:, 1:2] * dirs[None, :, 0]  # (B, K) lateral (sign irrelevant)
+    inside = hit[:, None] & (jnp.abs(l) < rho) & (t > -rho)
+    d = t - jnp.sqrt(jnp.maximum(rho * rho - l * l, 0.0))
+    d = jnp.where(inside, d, cap)
+    return jnp.clip(jnp.min(d, axis=0), 0.0, cap)
+
+
+def segment_blocked(points_w: Array, hit: Array, a: Array, b: Array, rho: float) -> Array:
+    """(K,) bool: the segment a_k -> b (a (K, 2), b (2,)) passes within rho of a hit point."""
+    ab = b[None] - a  # (K, 2)
+    L2 = jnp.maximum(jnp.sum(ab * ab, -1), 1e-12)  # (K,)
+    ap = points_w[:, None, :] - a[None]  # (B, K, 2)
+    tt = jnp.clip(jnp.sum(ap * ab[None], -1) / L2[None], 0.0, 1.0)  # (B, K)
+    closest = a[None] + tt[..., None] * ab[None]
+    dist2 = jnp.sum((points_w[:, None, :] - closest) ** 2, -1)
+    return jnp.any(hit[:, None] & (dist2 < rho * rho), axis=0)
+
+
+def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Array, theta_target: Array, prev_choice: Array,
+          have_prev: Array, safety_radius: float, lidar_half_fov: float, v_max: float, pan_max: float) -> GuidanceOutput:
+    """One guidance update (module docstring). ``points_b`` (B, 2) scan points in the base frame."""
+    dtype = pose.dtype
+    p, th = pose[:2], pose[2]
+    c, s = jnp.cos(th), jnp.sin(th)
+    R = jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+    pts = points_b @ R.T + p[None]
+    rho = safety_radius + cfg.margin
+    Kc = cfg.num_headings
+    beta = th + jnp.arange(Kc, dtype=dtype) * (2 * jnp.pi / Kc)
+    beta = wrap(beta)
+    dirs = jnp.stack([jnp.cos(beta), jnp.sin(beta)], -1)
+    d = free_distances(pts, hit, p, dirs, rho, cfg.lookahead)
+    rel = wrap(beta - th)
+    seen = jnp.abs(rel) <= lidar_half_fov
+    d = jnp.where(seen, d, jnp.minimum(d, cfg.unseen_free))
+    to_g = g - p
+    dg = jnp.linalg.norm(to_g)
+    travel = jnp.minimum(d, dg)
+    O = p[None] + travel[:, None] * dirs
+    blocked = segment_blocked(pts, hit, O, g, rho)
+    anchor = jnp.where(have_prev, prev_choice, jnp.arctan2(to_g[1], to_g[0]))
+    J = (travel + jnp.linalg.norm(g[None] - O, axis=-1)
+         + cfg.w_block * blocked
+         + cfg.w_turn * jnp.abs(wrap(beta - anchor))
+         + cfg.w_fov * jnp.maximum(jnp.abs(wrap(theta_target - beta)) - pan_max, 0.0)
+         + cfg.w_short * (d < cfg.min_free))
+    k = jnp.argmin(J)
+    choice = beta[k]
+    free = d[k]
+    # the direct way: the goal bearing's own free distance
+    bearing = jnp.arctan2(to_g[1], to_g[0])
+    u_g = jnp.stack([jnp.cos(bearing), jnp.sin(bearing)])
+    d_direct = free_distances(pts, hit, p, u_g[None], rho, cfg.lookahead)[0]
+    direct_free = (d_direct >= jnp.minimum(dg, cfg.lookahead) - 1e-3) & (jnp.abs(wrap(bearing - th)) <= lidar_half_fov)
+    near = (dg <= cfg.near_radius) & direct_free
+    theta_ref = jnp.where(near, bearing, choice)
+    err = wrap(theta_ref - th)
+    align = jnp.maximum(jnp.cos(err), 0.0)
+    v_far = jnp.minimum(jnp.minimum(v_max, cfg.k_free * jnp.maximum(free - cfg.stop_margin, 0.0)), cfg.k_goal * dg) * align**2
+    arrive = dg <= cfg.arrive_radius
+    # polar go-to-point: the speed follows the goal's projection on the heading (never backwards)
+    v_near = jnp.minimum(v_max, cfg.k_goal * dg) * jnp.maximum(jnp.cos(wrap(bearing - th)), 0.0)
+    v_ref = jnp.where(near | arrive, v_near, v_far)
+    hw = jnp.where(arrive, 0.0, 1.0).astype(dtype)
+    theta_ref = jnp.where(arrive, th, theta_ref)
+    return GuidanceOutput(theta_ref=wrap(theta_ref), v_ref=v_ref.astype(dtype), heading_weight=hw, free=free,
+                          goal_distance=dg, direct_free=direct_free, choice=jnp.where(near, bearing, choice))
