@@ -410,7 +410,7 @@ class MPPIConfig:
     dt: float = _f(0.1, gt=0.0)  # prediction step (s); horizon * dt seconds of prediction
     temperature: float = _f(0.1, gt=0.0)  # lambda of the exponential weights exp(-(J - J_min) / lambda)
     noise_std: tuple[float, float, float, float] = _f((0.3, 0.6, 0.5, 0.5), length=4, ge=0.0)
-    noise_correlation: float = _f(0.0, ge=0.0, lt=1.0)  # AR(1) coefficient of the noise along the horizon
+    noise_knots: int = _f(0, ge=0)  # noise drawn at this many steps, linearly interpolated between (0: white per step)
     seed: int = _f(0, ge=0)  # PRNG key of the sampler, folded with the step count
     gimbal_gain: float = _f(0.0, ge=0.0)  # ancillary pointing law on the gimbal in the rollouts (1/s); 0: pure MPPI
     # obstacles: the nearest lidar hit in each of num_points sectors, fixed in the world
@@ -446,7 +446,7 @@ class GuidanceConfig:
     min_free: float = _f(0.15, ge=0.0)  # m
     stop_margin: float = _f(0.05, ge=0.0)  # m kept before the free distance when setting v_ref
     k_free: float = _f(1.0, gt=0.0)  # v_ref <= k_free (free - stop_margin), 1/s
-    k_goal: float = _f(0.8, gt=0.0)  # v_ref <= k_goal |g - p|, 1/s
+    k_goal: float = _f(1.5, gt=0.0)  # v_ref <= k_goal |g - p|, 1/s
     near_radius: float = _f(1.0, ge=0.0)  # m: go straight for the goal within this, when the way is free
     arrive_radius: float = _f(0.02, ge=0.0)  # m: the heading is left free within this
     q_speed: float = _f(2.0, ge=0.0)  # weight of (v_i - v_ref)^2 in the QP

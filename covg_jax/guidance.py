@@ -6,8 +6,8 @@ Inputs: the goal base position g (``goal.py``, from vision), the base pose, the 
 base frame, the target azimuth and the previous choice. For each of ``num_headings`` candidate
 world headings beta_k (the full circle), with u_k its unit vector:
 
-* free distance d_k: how far a disc of radius rho = r_f + ``margin`` moves along u_k before it
-  touches a scan point (the corridor test of eq. 10 in the candidate's direction), capped at
+* free distance d_k: how far a disc of radius r_f moves along u_k before it touches a scan point
+  ahead of its centre (the corridor test of eq. 10 in the candidate's direction), capped at
   ``lookahead``; candidates outside the lidar's field of view get ``unseen_free`` (unknown space,
   reachable only after turning to look);
 * end point O_k = p + min(d_k, |g - p|) u_k; cost, as in tangent-bug planners,
@@ -57,7 +57,7 @@ def free_distances(points_w: Array, hit: Array, p: Array, dirs: Array, rho: floa
     rel = points_w - p[None]  # (B, 2)
     t = rel @ dirs.T  # (B, K) along
     l = rel[:, 0:1] * dirs[None, :, 1] - rel[:, 1:2] * dirs[None, :, 0]  # (B, K) lateral (sign irrelevant)
-    inside = hit[:, None] & (jnp.abs(l) < rho) & (t > -rho)
+    inside = hit[:, None] & (jnp.abs(l) < rho) & (t >= 0)  # a point behind the centre is moved away from
     d = t - jnp.sqrt(jnp.maximum(rho * rho - l * l, 0.0))
     d = jnp.where(inside, d, cap)
     return jnp.clip(jnp.min(d, axis=0), 0.0, cap)
@@ -82,12 +82,12 @@ def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Arra
     c, s = jnp.cos(th), jnp.sin(th)
     R = jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
     pts = points_b @ R.T + p[None]
-    rho = safety_radius + cfg.margin
+    rho = safety_radius + cfg.margin  # for the way from an end point to the goal
     Kc = cfg.num_headings
     beta = th + jnp.arange(Kc, dtype=dtype) * (2 * jnp.pi / Kc)
     beta = wrap(beta)
     dirs = jnp.stack([jnp.cos(beta), jnp.sin(beta)], -1)
-    d = free_distances(pts, hit, p, dirs, rho, cfg.lookahead)
+    d = free_distances(pts, hit, p, dirs, safety_radius, cfg.lookahead)
     rel = wrap(beta - th)
     seen = jnp.abs(rel) <= lidar_half_fov
     d = jnp.where(seen, d, jnp.minimum(d, cfg.unseen_free))
@@ -108,7 +108,7 @@ def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Arra
     # the direct way: the goal bearing's own free distance
     bearing = jnp.arctan2(to_g[1], to_g[0])
     u_g = jnp.stack([jnp.cos(bearing), jnp.sin(bearing)])
-    d_direct = free_distances(pts, hit, p, u_g[None], rho, cfg.lookahead)[0]
+    d_direct = free_distances(pts, hit, p, u_g[None], safety_radius, cfg.lookahead)[0]
     direct_free = (d_direct >= jnp.minimum(dg, cfg.lookahead) - 1e-3) & (jnp.abs(wrap(bearing - th)) <= lidar_half_fov)
     near = (dg <= cfg.near_radius) & direct_free
     theta_ref = jnp.where(near, bearing, choice)

@@ -188,7 +188,10 @@ def assemble(
     E = jnp.eye(nU, dtype=dtype).reshape(Hh, 4, nU)  # E_i selects u_i
     A_trk = A_s * jnp.asarray([base_tracking, base_tracking, 1.0, 1.0], dtype)
     G = jnp.einsum("ikc,icn->ikn", A_trk, E) + c.gain_k * T[:Hh]
-    h = c.gain_k * e_off[:Hh]
+    # with the base columns scaled out, the nominal base inputs' feature rates stay in the residual
+    # (the gimbal servo anticipates the planned base motion: real-time iteration on U_bar)
+    base_rate = jnp.einsum("ikc,ic->ik", A_s * jnp.asarray([1.0 - base_tracking, 1.0 - base_tracking, 0.0, 0.0], dtype), U_bar)
+    h = c.gain_k * e_off[:Hh] + base_rate
     Q = jnp.einsum("ikn,ikl,ilm->nm", G, W_eff, G)
     g = jnp.einsum("ikn,ikl,il->n", G, W_eff, h)
 

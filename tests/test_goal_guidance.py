@@ -1,0 +1,164 @@
+"""The default CoVG-MPC's goal estimate (goal.py), guidance (guidance.py) and closed-loop behaviour:
+convergence from all around an obstacle-free goal, leaving a wall it stopped at."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from covg_jax import camera, controller as ctl, goal, guidance, kinematics as kin, sim, sweep
+from covg_jax.config import replace, resolve_config
+from covg_jax.scene import box_vertices, pad_polygon, point_gimbal, scene_from_config
+
+CFG = resolve_config("paper_sim")
+K = camera.Intrinsics.from_config(CFG.camera, jnp.float64)
+GEOM = kin.Geometry.from_config(CFG.robot, jnp.float64)
+EMPTY = scene_from_config(CFG).replace(circle_mask=jnp.zeros(8, bool), polygon_mask=jnp.zeros(8, bool))
+
+
+def _f64(tree):
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
+@pytest.fixture(scope="module")
+def x64():
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", False)
+
+
+def test_base_goal_sees_s_star_for_every_heading(x64):
+    # every point of the goal circle, with pan = yaw - theta, has the desired camera pose
+    sc = _f64(EMPTY)
+    d = sc.desired_state
+    q = jnp.asarray([0.0, 0.0, d[2] + d[3], d[4]])
+    cam_d = kin.camera_pose(d, GEOM)
+    # the virtual state's pan origin coincides with the desired one: solve q's xy from it
+    q = q.at[:2].set(d[:2] + (kin.rot_z(d[2])[:2, :2] - kin.rot_z(q[2])[:2, :2]) @ GEOM.pan_offset[:2])
+    for theta in np.linspace(-3, 3, 7):
+        g = goal.base_goal(q, jnp.asarray(theta), GEOM)
+        st_ = jnp.asarray([g[0], g[1], theta, q[2] - theta, q[3]])
+        np.testing.assert_allclose(np.asarray(kin.camera_pose(st_, GEOM)), np.asarray(cam_d), atol=1e-12)
+
+
+def test_goal_estimate_recovers_the_desired_pose_from_random_starts(x64):
+    scenes = _f64(sweep.make_scenes(CFG, 24, 5, fixed=False, dtype=jnp.float32))
+
+    def one(sc):
+        x = sc.start_state
+        proj = camera.project(K, kin.points_in_camera(x, GEOM, sc.target_points))
+        est = goal.estimate(jnp.zeros(4), jnp.asarray(False), x, proj.s, proj.visible, K, GEOM, sc.s_star, sc.Z_star,
+                            CFG.camera.min_depth)
+        true_Z = kin.points_in_camera(x, GEOM, sc.target_points)[2]
+        return goal.base_goal(est.q, sc.desired_state[2], GEOM), est.ok, est.Z, true_Z
+
+    g, ok, Z, Zt = jax.jit(jax.vmap(one))(scenes)
+    valid = np.asarray(scenes.valid)
+    assert np.all(np.asarray(ok)[valid])
+    np.testing.assert_allclose(np.asarray(g)[valid], np.asarray(scenes.desired_state[:, :2])[valid], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(Z)[valid], np.asarray(Zt)[valid], rtol=1e-6)
+
+
+def test_free_distances_match_the_corridor_margin():
+    # a straight wall 2 m ahead: free distance along the heading = 2 - r_f; 90 degrees off: cap
+    pts = jnp.stack([jnp.full(41, 2.0), jnp.linspace(-2, 2, 41)], -1)
+    hit = jnp.ones(41, bool)
+    dirs = jnp.asarray([[1.0, 0.0], [0.0, 1.0]])
+    d = guidance.free_distances(pts, hit, jnp.zeros(2), dirs, 0.45, 3.0)
+    np.testing.assert_allclose(np.asarray(d), [2.0 - 0.45, 3.0], atol=0.01)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-3.0, 3.0), st.floats(1.0, 5.0), st.floats(-1.0, 1.0))
+def test_guidance_goes_straight_when_the_way_is_free(bearing, dist, heading_off):
+    # no obstacle: the heading reference is the goal's bearing (within one candidate spacing)
+    th = bearing + heading_off
+    pose = jnp.asarray([0.0, 0.0, th])
+    g = dist * jnp.asarray([np.cos(bearing), np.sin(bearing)])
+    pts = jnp.zeros((5, 2))
+    out = guidance.guide(CFG.controller.guidance, pose, g, pts, jnp.zeros(5, bool), jnp.asarray(bearing), jnp.asarray(0.0),
+                         jnp.asarray(False), 0.45, np.pi / 2, 0.8, 2.6)
+    spacing = 2 * np.pi / CFG.controller.guidance.num_headings
+    err = abs(float(guidance.wrap(out.theta_ref - bearing)))
+    assert err <= spacing / 2 + 1e-5
+    assert float(out.v_ref) >= 0.0
+
+
+def test_guidance_never_picks_a_blocked_heading_and_keeps_its_side():
+    # a wall across the way to the goal, open at both ends: a side is chosen, the straight
+    # heading is not, and the next call with the same scene keeps the side
+    ys = jnp.linspace(-1.5, 1.5, 61)
+    pts = jnp.stack([jnp.full(61, 1.0), ys], -1)
+    hit = jnp.ones(61, bool)
+    pose = jnp.asarray([0.0, 0.0, 0.0])
+    g = jnp.asarray([4.0, 0.0])
+    gc = CFG.controller.guidance
+    a = guidance.guide(gc, pose, g, pts, hit, jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(False), 0.45, np.pi / 2, 0.8, 2.6)
+    assert abs(float(a.theta_ref)) > 0.3 and float(a.free) > 0.5
+    b = guidance.guide(gc, pose, g, pts, hit, jnp.asarray(0.0), a.choice, jnp.asarray(True), 0.45, np.pi / 2, 0.8, 2.6)
+    assert np.sign(float(b.theta_ref)) == np.sign(float(a.theta_ref))
+    # the mirrored preference: anchored on the other side, it stays there
+    c = guidance.guide(gc, pose, g, pts, hit, jnp.asarray(0.0), -a.choice, jnp.asarray(True), 0.45, np.pi / 2, 0.8, 2.6)
+    assert np.sign(float(c.theta_ref)) == -np.sign(float(a.theta_ref))
+
+
+def _starts(n=24):
+    """Start poses around the goal of EMPTY: distances 1-4 m behind it (away from the target),
+    lateral offsets up to 1.5 m, headings all round."""
+    d = np.asarray(EMPTY.desired_state)
+    back = np.array([np.cos(d[2] + np.pi), np.sin(d[2] + np.pi)])
+    side = np.array([-back[1], back[0]])
+    out = []
+    for i in range(n):
+        along = [1.0, 2.5, 4.0][i % 3]
+        lat = [-1.5, -0.75, 0.0, 0.75, 1.5][i % 5]
+        along = max(along, 0.0) if abs(lat) < along else along
+        xy = d[:2] + along * back + lat * side
+        heading = -np.pi + 2 * np.pi * (i % 8) / 8 + 0.1
+        out.append(np.array([xy[0], xy[1], heading, 0.0, 0.0]))
+    return np.stack(out)
+
+
+def test_converges_from_all_around_an_obstacle_free_goal():
+    cfg = replace(CFG, **{"sim.end_on_success": False, "sim.steps": 500, "lidar.num_beams": 91})
+    starts = _starts(24)
+
+    def scene_at(x0):
+        return EMPTY.replace(start_state=point_gimbal(cfg, jnp.asarray(x0, jnp.float32), EMPTY.target_points))
+
+    scenes = jax.vmap(scene_at)(jnp.asarray(starts, jnp.float32))
+    params = ctl.init_params(cfg)
+    m = sim.run_batch(cfg, params, scenes, jax.random.split(jax.random.PRNGKey(0), len(starts)))
+    final = np.asarray(m.final_error_px)
+    assert not np.any(np.asarray(m.collision)) and not np.any(np.asarray(m.lost))
+    assert np.all(final < 3.0), np.round(final, 2)
+
+
+def test_leaves_a_wall_it_stopped_at_without_spinning():
+    # stopped at r_f in front of a wall across the way to the goal; the wall is open to one side
+    d = np.asarray(EMPTY.desired_state)
+    back = np.array([np.cos(d[2] + np.pi), np.sin(d[2] + np.pi)])
+    side = np.array([-back[1], back[0]])
+    start_xy = d[:2] + 3.5 * back
+    gap = CFG.robot.safety_radius + 0.02 + 0.1  # clearance r_f to the wall face (box half-thickness 0.1)
+    wall_c = start_xy - gap * back + 0.8 * side  # extends 2 m to one side, 0.2 m past the centreline on the other... then open
+    poly = pad_polygon(box_vertices(wall_c, (0.2, 3.0), float(np.arctan2(back[1], back[0]))), CFG.scene.max_vertices)
+    sc = EMPTY.replace(polygons=EMPTY.polygons.at[0].set(jnp.asarray(poly, jnp.float32)),
+                       polygon_mask=EMPTY.polygon_mask.at[0].set(True))
+    heading = float(np.arctan2(-back[1], -back[0]))
+    sc = sc.replace(start_state=point_gimbal(CFG, jnp.asarray([*start_xy, heading, 0.0, 0.0], jnp.float32), sc.target_points))
+    cfg = replace(CFG, **{"sim.steps": 200, "lidar.num_beams": 91})
+    traj, m = sim.rollout(cfg, ctl.init_params(cfg), sc, jax.random.PRNGKey(0))
+    X = np.asarray(traj.states)
+    U = np.asarray(traj.u_applied)
+    assert not bool(m.collision)
+    moved = np.linalg.norm(X[:, :2] - X[0, :2], axis=1)
+    t_leave = np.argmax(moved > 0.5) * cfg.sim.dt
+    assert moved.max() > 0.5 and t_leave <= 5.0, t_leave
+    spin = (np.abs(U[:, 0]) < cfg.sim.stall_speed) & (np.abs(U[:, 1]) >= cfg.sim.spin_omega)
+    longest, run = 0, 0
+    for s_ in spin:
+        run = run + 1 if s_ else 0
+        longest = max(longest, run)
+    assert longest * cfg.sim.dt <= 2.0, longest * cfg.sim.dt
