@@ -327,7 +327,7 @@ class ADPConfig:
 
 @dataclass(frozen=True)
 class QPConfig:
-    backend: str = _f("ipm", choices=("ipm", "qpax", "jaxopt_osqp"))
+    backend: str = _f("ipm", choices=("ipm", "qpax", "jaxopt_osqp", "active_set", "daqp", "osqp"))  # qp.py; daqp/osqp: C solvers via host callbacks (test extras)
     max_iter: int = _f(30, ge=1)
     tol: float = _f(1e-11, gt=0.0)  # float64; float32 uses max(tol, 1e3 eps) (controller.qp_settings)
     fov_slack_weight: float = _f(10.0, gt=0.0)  # quadratic weight of the soft-row slacks (mpc.py)
@@ -406,13 +406,13 @@ class MPPIConfig:
     inputs in SI units; stage terms are summed over the horizon and multiplied by ``dt``."""
 
     num_samples: int = _f(256, ge=2)  # K sampled input sequences per step (sample 0: the shifted plan, 1: brake)
-    horizon: int = _f(30, ge=1)  # prediction steps
-    dt: float = _f(0.1, gt=0.0)  # prediction step (s); horizon * dt seconds of prediction
+    horizon: int = _f(20, ge=1)  # prediction steps
+    dt: float = _f(0.15, gt=0.0)  # prediction step (s); horizon * dt seconds of prediction
     temperature: float = _f(0.1, gt=0.0)  # lambda of the exponential weights exp(-(J - J_min) / lambda)
-    noise_std: tuple[float, float, float, float] = _f((0.3, 0.6, 0.5, 0.5), length=4, ge=0.0)
-    noise_knots: int = _f(0, ge=0)  # noise drawn at this many steps, linearly interpolated between (0: white per step)
+    noise_std: tuple[float, float, float, float] = _f((0.3, 0.5, 0.1, 0.1), length=4, ge=0.0)  # [v, omega, psi_dot, phi_dot]
+    noise_knots: int = _f(6, ge=0)  # noise drawn at this many steps, linearly interpolated between (0: white per step)
     seed: int = _f(0, ge=0)  # PRNG key of the sampler, folded with the step count
-    gimbal_gain: float = _f(0.0, ge=0.0)  # ancillary pointing law on the gimbal in the rollouts (1/s); 0: pure MPPI
+    gimbal_gain: float = _f(3.0, ge=0.0)  # ancillary pointing law on the gimbal in the rollouts (1/s); 0: pure MPPI
     # obstacles: the nearest lidar hit in each of num_points sectors, fixed in the world
     num_points: int = _f(36, ge=1)
     max_point_range: float = _f(4.0, gt=0.0)  # hits farther than this are ignored (m)
@@ -426,7 +426,7 @@ class MPPIConfig:
     w_obstacle: float = _f(5.0, ge=0.0)  # smooth repulsion relu(margin - (d - r_f))^2 / margin^2 per second
     obstacle_margin: float = _f(0.4, gt=0.0)  # m beyond r_f where the repulsion acts
     r: tuple[float, float, float, float] = _f((0.02, 0.02, 0.01, 0.01), length=4, ge=0.0)  # effort u^T R u per second
-    s: tuple[float, float, float, float] = _f((0.1, 0.05, 0.02, 0.02), length=4, ge=0.0)  # smoothness (du/dt)^T S (du/dt) dt^2 ... per step
+    s: tuple[float, float, float, float] = _f((0.01, 0.01, 0.01, 0.01), length=4, ge=0.0)  # smoothness (du/dt)^T S (du/dt) per second
 
 
 @dataclass(frozen=True)
@@ -455,6 +455,8 @@ class GuidanceConfig:
     goal_init_iterations: int = _f(12, ge=1)  # ... from the cold initial guess
     goal_accept_px: float = _f(5.0, gt=0.0)  # RMS reprojection residual above which the goal estimate is rejected
     use_goal_depth: bool = True  # the QP's depths from the goal estimate (else depth.py's estimate)
+    goal_velocity_tau: float = _f(0.5, gt=0.0)  # s: low-pass time constant of the goal's velocity estimate
+    feedforward: float = _f(1.0, ge=0.0, le=1.0)  # share of the goal's velocity fed forward into v_ref (moving targets)
 
 
 @dataclass(frozen=True)

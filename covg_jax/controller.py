@@ -83,6 +83,7 @@ class ControllerState:
     goal_q: Array  # (4,) vision goal estimate (goal.py), virtual state [gx, gy, yaw, phi]
     goal_have: Array  # bool: goal_q holds an accepted estimate
     guide_choice: Array  # the guidance's last chosen world heading (hysteresis, guidance.py)
+    goal_v: Array  # (2,) low-pass world velocity of the virtual goal (moving targets)
 
 
 @struct.dataclass
@@ -138,6 +139,7 @@ def init_state(cfg: Config, params: ControllerParams, obs: Observation | None = 
         goal_q=jnp.zeros(4, dtype),
         goal_have=jnp.asarray(False),
         guide_choice=jnp.zeros((), dtype),
+        goal_v=jnp.zeros(2, dtype),
     )
 
 
@@ -190,6 +192,7 @@ class Prepared:
     goal: goal.GoalEstimate
     guide: guidance.GuidanceOutput
     goal_xy: Array
+    goal_v: Array
 
 
 def prepare(
@@ -267,13 +270,20 @@ def prepare(
                              gc.goal_iterations, gc.goal_init_iterations, gc.goal_accept_px)
         have_goal = gest.ok | cstate.goal_have
         g_xy = goal.base_goal(gest.q, x[2], geom)
+        # the virtual goal's velocity (its xy does not move with the base heading), low-passed
+        a = min(dt / gc.goal_velocity_tau, 1.0)
+        v_meas = (gest.q[:2] - cstate.goal_q[:2]) / dt
+        fresh = gest.ok & cstate.goal_have & jnp.all(jnp.isfinite(v_meas))
+        goal_v = jnp.where(fresh, (1.0 - a) * cstate.goal_v + a * v_meas, cstate.goal_v)
         gd = guidance.guide(gc, x[:3], g_xy, scan.points, scan.hit, theta_t, cstate.guide_choice, cstate.has_prev,
-                            cfg.robot.safety_radius, 0.5 * math.radians(cfg.lidar.fov_deg), cfg.robot.v_max, cfg.robot.pan_max)
+                            cfg.robot.safety_radius, 0.5 * math.radians(cfg.lidar.fov_deg), cfg.robot.v_max, cfg.robot.pan_max,
+                            goal_velocity=goal_v)
     else:  # paper A as printed: VICG only; the goal fields are carried unchanged
         z0 = jnp.zeros((), dtype)
         gest = goal.GoalEstimate(q=cstate.goal_q, residual_px=z0, ok=jnp.asarray(False), Z=Z)
         have_goal = jnp.asarray(False)
         g_xy = jnp.full((2,), jnp.nan, dtype)
+        goal_v = cstate.goal_v
         gd = guidance.GuidanceOutput(theta_ref=g.theta_ref, v_ref=z0, heading_weight=jnp.ones((), dtype), free=clr.m_c,
                                      goal_distance=jnp.asarray(jnp.nan, dtype), direct_free=jnp.asarray(False),
                                      choice=cstate.guide_choice)
@@ -297,7 +307,7 @@ def prepare(
     return Prepared(
         x=x, s=s, visible=visible, any_visible=any_visible, state_ok=state_ok, finite_px=finite_px, lidar_bad=lidar_bad,
         depth=est, A0=A0, clearance=clr, margins=m, kappa=kappa, e=e, critic=critic, td_delta=td_delta, guidance=g,
-        U_bar=U_bar, problem=prob, goal=gest, guide=gd, goal_xy=jnp.where(use_goal, g_xy, jnp.nan),
+        U_bar=U_bar, problem=prob, goal=gest, guide=gd, goal_xy=jnp.where(use_goal, g_xy, jnp.nan), goal_v=goal_v,
     )
 
 
@@ -365,6 +375,7 @@ def step(
         goal_q=pre.goal.q,
         goal_have=cstate.goal_have | pre.goal.ok,
         guide_choice=pre.guide.choice,
+        goal_v=pre.goal_v,
     )
     info = StepInfo(
         qp_status=sol.status,

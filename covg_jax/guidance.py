@@ -24,7 +24,9 @@ world headings beta_k (the full circle), with u_k its unit vector:
 Outputs: theta_ref = beta_k* and v_ref = min(v_max, k_free (d_k* - stop_margin), k_goal |g - p|),
 reduced by cos^2 of the heading error (0 beyond 90 degrees: turn first). Within ``near_radius`` of
 the goal with the direct way free, theta_ref is the bearing to g and v_ref = k_goal |g - p| cos(alpha),
-the polar go-to-point law of a unicycle; within ``arrive_radius`` the heading is left free.
+the polar go-to-point law of a unicycle; within ``arrive_radius`` the heading is left free. For a
+moving target the goal's velocity (estimated by the controller from successive goal estimates) is
+fed forward: v_ref += feedforward * max(v_g . heading, 0) cos(err)^+ .
 """
 
 from __future__ import annotations
@@ -75,8 +77,12 @@ def segment_blocked(points_w: Array, hit: Array, a: Array, b: Array, rho: float)
 
 
 def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Array, theta_target: Array, prev_choice: Array,
-          have_prev: Array, safety_radius: float, lidar_half_fov: float, v_max: float, pan_max: float) -> GuidanceOutput:
-    """One guidance update (module docstring). ``points_b`` (B, 2) scan points in the base frame."""
+          have_prev: Array, safety_radius: float, lidar_half_fov: float, v_max: float, pan_max: float,
+          goal_velocity: Array | None = None) -> GuidanceOutput:
+    """One guidance update (module docstring). ``points_b`` (B, 2) scan points in the base frame.
+    ``goal_velocity`` (2,): the goal's estimated world velocity; ``feedforward`` times its
+    component along the heading is added to v_ref (a moving target is followed without the lag of
+    the proportional law)."""
     dtype = pose.dtype
     p, th = pose[:2], pose[2]
     c, s = jnp.cos(th), jnp.sin(th)
@@ -119,6 +125,9 @@ def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Arra
     # polar go-to-point: the speed follows the goal's projection on the heading (never backwards)
     v_near = jnp.minimum(v_max, cfg.k_goal * dg) * jnp.maximum(jnp.cos(wrap(bearing - th)), 0.0)
     v_ref = jnp.where(near | arrive, v_near, v_far)
+    if goal_velocity is not None:
+        ff = cfg.feedforward * jnp.maximum(goal_velocity @ jnp.stack([c, s]), 0.0) * align
+        v_ref = jnp.minimum(v_ref + ff, v_max)
     hw = jnp.where(arrive, 0.0, 1.0).astype(dtype)
     theta_ref = jnp.where(arrive, th, theta_ref)
     return GuidanceOutput(theta_ref=wrap(theta_ref), v_ref=v_ref.astype(dtype), heading_weight=hw, free=free,
