@@ -423,7 +423,7 @@ class MPPIConfig:
     w_fov_count: float = _f(1.0, ge=0.0)  # per feature outside the FOV box, per second
     w_behind: float = _f(10.0, ge=0.0)  # per feature behind the camera, per second
     w_collision: float = _f(1.0e4, ge=0.0)  # per predicted step with the footprint centre within r_f of a point
-    w_obstacle: float = _f(5.0, ge=0.0)  # smooth repulsion relu(margin - (d - r_f))^2 / margin^2 per second
+    w_obstacle: float = _f(1.0, ge=0.0)  # smooth repulsion relu(margin - (d - r_f))^2 / margin^2 per second
     obstacle_margin: float = _f(0.4, gt=0.0)  # m beyond r_f where the repulsion acts
     r: tuple[float, float, float, float] = _f((0.02, 0.02, 0.01, 0.01), length=4, ge=0.0)  # effort u^T R u per second
     s: tuple[float, float, float, float] = _f((0.01, 0.01, 0.01, 0.01), length=4, ge=0.0)  # smoothness (du/dt)^T S (du/dt) per second
@@ -439,8 +439,9 @@ class GuidanceConfig:
     margin: float = _f(0.05, ge=0.0)  # m added to r_f for the candidates' free distances
     lookahead: float = _f(3.0, gt=0.0)  # m: free distances are capped here
     unseen_free: float = _f(0.5, ge=0.0)  # m credited to headings outside the lidar's field of view
+    w_unseen: float = _f(10.0, ge=0.0)  # m of cost for a heading outside the lidar's field of view (unknown space)
     w_block: float = _f(5.0, ge=0.0)  # m of cost when the way from a candidate's end point to the goal is blocked
-    w_turn: float = _f(0.3, ge=0.0)  # m per rad away from the previous choice (hysteresis)
+    w_turn: float = _f(0.5, ge=0.0)  # m per rad away from the previous choice (hysteresis)
     w_fov: float = _f(5.0, ge=0.0)  # m per rad of target bearing beyond the pan reach
     w_short: float = _f(10.0, ge=0.0)  # m of cost for a candidate freer than min_free
     min_free: float = _f(0.15, ge=0.0)  # m

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import __version__, adp, controller as ctl, guard, lidar as lidar_mod
-from .config import Config, config_from_dict, config_to_dict
+from .config import Config, config_from_dict, config_to_dict, replace
 from .fsutil import atomic_folder
 
 FORMAT_VERSION = 1
@@ -257,7 +257,7 @@ def load_bundle(path: str | Path, dtype=jnp.float64) -> tuple[dict, Config, ctl.
     if got != want:
         raise BundleError(f"{path}: config hash mismatch: the manifest config hashes to {got[:16]}..., the manifest says {want[:16]}...")
     try:
-        cfg = config_from_dict(man["config"])
+        cfg = manifest_config(man)
     except Exception as exc:  # noqa: BLE001 - ConfigError names the field
         raise BundleError(f"{path}: manifest config is not valid: {exc}") from exc
     npz = path / "params.npz"
@@ -359,14 +359,25 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, dtype: str = "flo
 # numerics (controller.qp: iteration caps, loop kind, tolerances change how exactly the same QP is
 # solved, not the cost the parameters were fitted for), the baselines' sections (ibvs, ppc,
 # mpc_hc, ...), sim.steps, seeds, the scene and batching.
-COVG_CONTROLLER_KEYS = ("horizon", "q_track", "q_theta", "r", "s", "gain_k", "alpha", "mu", "lambda_g", "lambda_b",
+COVG_CONTROLLER_KEYS = ("guidance", "horizon", "q_track", "q_theta", "r", "s", "gain_k", "alpha", "mu", "lambda_g", "lambda_b",
                         "pixel_scale", "border_band_px", "border_gain", "unreliable_weight", "corridor_speed_limit",
                         "vicg", "adp", "depth")
 
 
 def _param_relevant(d: dict) -> dict:
     c = {k: d["controller"].get(k) for k in COVG_CONTROLLER_KEYS}
+    c["guidance"] = d["controller"].get("guidance")
     return {"camera": d["camera"], "robot": d["robot"], "lidar": d["lidar"], "controller": c, "dt": d["sim"]["dt"]}
+
+
+def manifest_config(man: dict) -> Config:
+    """The config a bundle was trained with. A manifest from before the ``controller.guidance``
+    section existed was trained under paper A's VICG guidance (``covg_mpc_paper``), whatever the
+    loader's default guidance is now."""
+    cfg = config_from_dict(man["config"])
+    if "guidance" not in man["config"].get("controller", {}):
+        cfg = replace(cfg, **{"controller.guidance.mode": "vicg"})
+    return cfg
 
 
 def compatible(cfg: Config, bundle_cfg: Config) -> bool:
@@ -386,7 +397,7 @@ def default_params(cfg: Config, dtype=jnp.float32, directory: str | Path | None 
     for b in sorted(p for p in d.iterdir() if (p / "manifest.json").exists()):
         try:
             man = read_manifest(b)
-            if not compatible(cfg, config_from_dict(man["config"])):
+            if not compatible(cfg, manifest_config(man)):
                 continue
             _, _, params = load_bundle(b, dtype)
         except Exception as exc:  # noqa: BLE001 - a broken bundle must not break a sweep

@@ -8,13 +8,16 @@ world headings beta_k (the full circle), with u_k its unit vector:
 
 * free distance d_k: how far a disc of radius r_f moves along u_k before it touches a scan point
   ahead of its centre (the corridor test of eq. 10 in the candidate's direction), capped at
-  ``lookahead``; candidates outside the lidar's field of view get ``unseen_free`` (unknown space,
-  reachable only after turning to look);
+  ``lookahead``; candidates outside the lidar's field of view get ``unseen_free`` and a cost
+  ``w_unseen`` (unknown space: chosen only when every seen heading is worse, e.g. boxed in; without
+  the cost, a scan that no longer shows an obstacle behind the robot made its way look free and
+  the choice flipped back and forth);
 * end point O_k = p + min(d_k, |g - p|) u_k; cost, as in tangent-bug planners,
 
-      J_k = |O_k - p| + |g - O_k| + w_block [segment O_k -> g passes within rho of a scan point]
+      J_k = |O_k - p| + |g - O_k| + w_block b_k (b_k in [0, 1]: how deep the segment O_k -> g
+            passes into the rho-disc of a scan point, 0 clear)
             + w_turn |wrap(beta_k - beta_prev)| + w_fov max(0, |wrap(theta_t - beta_k)| - pan_reach)
-            + w_short [d_k < min_free],
+            + w_short [d_k < min_free] + w_unseen [beta_k outside the lidar's view],
 
   so the direct heading wins whenever the way to the goal is free (J = |g - p|), a blocked heading
   is never chosen while an unblocked one exists, the side chosen once is kept (hysteresis: the
@@ -66,14 +69,17 @@ def free_distances(points_w: Array, hit: Array, p: Array, dirs: Array, rho: floa
 
 
 def segment_blocked(points_w: Array, hit: Array, a: Array, b: Array, rho: float) -> Array:
-    """(K,) bool: the segment a_k -> b (a (K, 2), b (2,)) passes within rho of a hit point."""
+    """(K,) in [0, 1]: how deep the segment a_k -> b (a (K, 2), b (2,)) passes into the rho-disc of
+    the nearest hit point: 0 clear, 1 through a point (graded, so that among blocked ways the least
+    blocked one is preferred)."""
     ab = b[None] - a  # (K, 2)
     L2 = jnp.maximum(jnp.sum(ab * ab, -1), 1e-12)  # (K,)
     ap = points_w[:, None, :] - a[None]  # (B, K, 2)
     tt = jnp.clip(jnp.sum(ap * ab[None], -1) / L2[None], 0.0, 1.0)  # (B, K)
     closest = a[None] + tt[..., None] * ab[None]
     dist2 = jnp.sum((points_w[:, None, :] - closest) ** 2, -1)
-    return jnp.any(hit[:, None] & (dist2 < rho * rho), axis=0)
+    dmin = jnp.sqrt(jnp.min(jnp.where(hit[:, None], dist2, jnp.inf), axis=0) + 1e-12)
+    return jnp.clip((rho - dmin) / rho, 0.0, 1.0)
 
 
 def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Array, theta_target: Array, prev_choice: Array,
@@ -107,7 +113,8 @@ def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Arra
          + cfg.w_block * blocked
          + cfg.w_turn * jnp.abs(wrap(beta - anchor))
          + cfg.w_fov * jnp.maximum(jnp.abs(wrap(theta_target - beta)) - pan_max, 0.0)
-         + cfg.w_short * (d < cfg.min_free))
+         + cfg.w_short * (d < cfg.min_free)
+         + cfg.w_unseen * ~seen)
     k = jnp.argmin(J)
     choice = beta[k]
     free = d[k]

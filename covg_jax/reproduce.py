@@ -34,10 +34,12 @@ from . import controllers, sim, sweep
 from .config import Config, replace, resolve_config
 from .scene import scene_from_config, target_offset
 
-SIM_METHODS = ("covg_mpc", "mpc_hc", "ppc_ibvs", "ibvs")
-ALL_METHODS = ("covg_mpc", "covg_no_projection", "covg_no_vicg", "covg_no_adp", "mpc_hc", "ppc_ibvs", "ibvs", "ibvs_depth_est")
+SIM_METHODS = ("covg_mpc", "covg_mpc_paper", "mpc_hc", "ppc_ibvs", "ibvs")
+ALL_METHODS = ("oracle", "covg_mpc", "covg_mpc_paper", "mppi", "covg_no_projection", "covg_no_vicg", "covg_no_adp", "mpc_hc",
+               "ppc_ibvs", "ibvs", "ibvs_depth_est")
 PAPER_SIM = {  # paper A section IV.A, Fig. 3b and text
     "covg_mpc": "converges smoothly, error ~0.34, reaches the target region",
+    "covg_mpc_paper": "converges smoothly, error ~0.34, reaches the target region",
     "mpc_hc": "no feasible solution, stalls before the obstacles, error plateaus ~2.0",
     "ppc_ibvs": "collides with the upcoming obstacle, error oscillates ~0.3",
 }
@@ -46,6 +48,7 @@ PAPER_SIM = {  # paper A section IV.A, Fig. 3b and text
 # 8 methods x 1000 scenes x 30 s fit in the 30-minute budget on 2 cores. On the paper scene this
 # variant gives the same outcomes as the full-rate one (docs/paper_a.md). ``--random-full`` keeps
 # the full-rate config instead.
+REASON_COLUMNS = ("lost", "stall_near_goal", "stall_blocked", "stall_open", "spin", "timeout")
 RANDOM_OVERRIDES = {"sim.dt": 0.1, "controller.horizon": 5, "sim.steps": 300}
 PAPER_HW = {"min_obstacle_distance_m": 0.51, "safety_threshold_m": 0.3, "rmse_px": 2.17, "fov_violation_rate": 0.0, "qp_failure_rate": 0.0}
 
@@ -105,10 +108,8 @@ def markdown_table(header: list[str], rows: list[list]) -> str:
 
 
 def _outcome(m) -> str:
-    for o in ("collision", "lost", "stall", "success"):
-        if bool(getattr(m, o)):
-            return o
-    return "time-out"
+    """The episode's one failure reason (``sim.REASONS``)."""
+    return sim.REASONS[int(m.reason)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -275,8 +276,11 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
         base = replace(base, **{"sim.steps": steps})
     sc = sweep.make_scenes(base, scenes, seed, fixed=False, dtype=dtype)
     keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 2), scenes)
+    from . import scoring
+
     results, rows = {}, []
     per_scene = {}
+    solvable, L_star = scoring.oracle_references(base, sc)
     for name in methods:
         cfg = controllers.configure(base, name)
         bar = None
@@ -305,6 +309,10 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
         med, lo, hi = bootstrap_median(np.asarray(m.rmse_px)[v])
         r["rmse_px_median"] = {"median": med, "ci95": (lo, hi)}
         r["reached_region"] = float(np.mean(np.asarray(m.reached_goal)[v]))
+        r["score"] = scoring.score_summary(m, solvable, L_star)
+        sv = v & np.asarray(solvable, bool)
+        k_sv = int(np.sum(np.asarray(m.success)[sv]))
+        r["success_on_solvable"] = {"rate": k_sv / max(int(sv.sum()), 1), "ci95": wilson(k_sv, int(sv.sum()))}
         r["scenes"] = n
         r["wall_s"] = wall
         r["label"] = controllers.label(name)
@@ -314,15 +322,23 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
         def pct(d):
             return f"{100 * d['rate']:.1f} [{100 * d['ci95'][0]:.1f}, {100 * d['ci95'][1]:.1f}]"
 
-        rows.append([r["label"], pct(r["success"]), pct(r["collision"]), pct(r["stall"]), pct(r["fov_violation"]),
-                     f"{100 * r['qp_failure']['rate']:.2f}" if uses_qp else "n/a",
-                     f"{med:.1f} [{lo:.1f}, {hi:.1f}]", f"{100 * r['reached_region']:.1f}"])
-    header = ["method", "success % [95% CI]", "collision %", "stall %", "FOV violation %", "QP failures (% of solves)",
-              "median RMSE px [95% CI]", "in target region at end %"]
+        sc_ = r["score"]
+        rows.append([r["label"], pct(r["success"]), f"{sc_['mean_spl']:.3f}", pct(r["success_on_solvable"]), pct(r["collision"]),
+                     " / ".join(f"{100 * sc_[f'reason_{k}_rate']:.1f}" for k in REASON_COLUMNS),
+                     pct(r["fov_violation"]), f"{100 * r['qp_failure']['rate']:.2f}" if uses_qp else "n/a",
+                     f"{med:.1f} [{lo:.1f}, {hi:.1f}]"])
+    header = ["method", "success % [95% CI]", "SPL", "success on oracle-solvable %", "collision %",
+              "lost / stall near goal / stall blocked / stall open / spin / timeout %", "FOV violation %",
+              "QP failures (% of solves)", "median RMSE px [95% CI]"]
     table = markdown_table(header, rows)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table_random.md").write_text(table)
-    results["_config"] = {"dt": base.sim.dt, "horizon": base.controller.horizon, "steps": base.sim.steps, "scenes": scenes, "seed": seed}
+    results["_config"] = {"dt": base.sim.dt, "horizon": base.controller.horizon, "steps": base.sim.steps, "scenes": scenes, "seed": seed,
+                          "oracle_solvable": int(np.sum(np.asarray(solvable) & np.asarray(sc.valid))),
+                          "oracle_unsolvable": int(np.sum(~np.asarray(solvable) & np.asarray(sc.valid)))}
+    table += (f"\nOracle-solvable scenes: {results['_config']['oracle_solvable']} of {int(np.sum(np.asarray(sc.valid)))} valid "
+              f"({results['_config']['oracle_unsolvable']} not solvable; they stay in every rate above).\n")
+    (out / "table_random.md").write_text(table)
     (out / "table_random.json").write_text(json.dumps(results, indent=2) + "\n")
 
     fig, ax = plt.subplots(figsize=(10, 4))
