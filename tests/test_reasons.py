@@ -159,4 +159,4 @@ def test_oracle_spl_is_one_on_a_straight_free_scene(name):
     solvable, L = scoring.oracle_references(cfg, batch)
     assert bool(m.success) and bool(solvable[0])
     s = scoring.spl(np.asarray(m.success)[None], np.asarray(m.path_length_m)[None], L)
-    assert s[0] >= 0.95, (float(m.path_length_m), L)
+    assert s[0] >= 0.99, (float(m.path_length_m), L)
