@@ -15,6 +15,8 @@ episodes.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import numpy as np
 
@@ -48,13 +50,21 @@ def spl(success, path_length_m, oracle_length_m) -> np.ndarray:
     return np.where(ok, out, np.nan)
 
 
+@functools.lru_cache(maxsize=8)
+def _reference_fn(cfg: Config):
+    """One jitted, vmapped ``planning.oracle_reference`` per config (compiled once per shape)."""
+    from . import planning
+
+    return jax.jit(jax.vmap(lambda sc: planning.oracle_reference(cfg, sc)))
+
+
 def oracle_references(cfg: Config, scenes, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
     """``(solvable, length_m)`` per scene from the privileged planner (``planning.oracle_reference``),
     vmapped in chunks; length is +inf where the scene is not solvable."""
     from . import planning
 
     n = int(np.asarray(scenes.start_state).shape[0])
-    fn = jax.jit(jax.vmap(lambda sc: planning.oracle_reference(cfg, sc)))
+    fn = _reference_fn(cfg)
     sol, length = [], []
     for a in range(0, n, chunk):
         sub = jax.tree_util.tree_map(lambda x: x[a:a + chunk], scenes)

@@ -219,16 +219,17 @@ def run_sweep(
         k = min(plot_episodes, scenes)
         from . import plots
 
-        if k > 0:
-            sub = jax.tree_util.tree_map(lambda a: a[:k], sc)
-            trajs, _ = jax.vmap(lambda s, kk: sim.rollout(cfg, params, s, kk))(sub, keys[:k])
-            plots.sweep_figures(cfg, sub, trajs, metrics, partial, shared_obstacles=fixed)
         idx = scoring.worst_indices(metrics, worst)
-        if len(idx):
-            sub = jax.tree_util.tree_map(lambda a: a[idx], sc)
-            trajs, _ = jax.vmap(lambda s, kk: sim.rollout(cfg, params, s, kk))(sub, keys[idx])
-            plots.worst_episodes(cfg, sub, trajs, [episode_title(metrics, int(i), extra) for i in idx],
-                                 partial / "worst_episodes.png")
+        both = np.concatenate([np.arange(k), idx]).astype(int)  # one batch of re-rolled episodes for both figures
+        if len(both):
+            sub_all = jax.tree_util.tree_map(lambda a: a[both], sc)
+            trajs_all, _ = jax.vmap(lambda s, kk: sim.rollout(cfg, params, s, kk))(sub_all, keys[both])
+            part = lambda tree, a, b: jax.tree_util.tree_map(lambda x: x[a:b], tree)  # noqa: E731
+            if k > 0:
+                plots.sweep_figures(cfg, part(sub_all, 0, k), part(trajs_all, 0, k), metrics, partial, shared_obstacles=fixed)
+            if len(idx):
+                plots.worst_episodes(cfg, part(sub_all, k, len(both)), part(trajs_all, k, len(both)),
+                                     [episode_title(metrics, int(i), extra) for i in idx], partial / "worst_episodes.png")
         summary["wall_s"] = time.perf_counter() - t_start
         (partial / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
