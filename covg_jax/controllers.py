@@ -31,7 +31,7 @@ from .config import Config, ConfigError, replace
 
 @dataclass(frozen=True)
 class Method:
-    policy: str  # covg | ibvs | ppc | mpc_hc | oracle | mppi
+    policy: str  # covg | ibvs | ppc | mpc_hc | oracle
     overrides: tuple[tuple[str, object], ...] = ()
     label: str = ""
     privileged: bool = False  # init takes ``scene=`` (the obstacle map and goal pose): a reference, not a method
@@ -52,11 +52,10 @@ METHODS: dict[str, Method] = {
         "MPC-HC",
     ),
     "oracle": Method("oracle", (), "oracle (privileged)", privileged=True),
-    "mppi": Method("mppi", (), "MPPI"),
 }
 
 NAMES = tuple(METHODS)
-BASELINES = ("ibvs", "ibvs_depth_est", "ppc_ibvs", "mpc_hc", "mppi")
+BASELINES = ("ibvs", "ibvs_depth_est", "ppc_ibvs", "mpc_hc")
 REFERENCES = ("oracle",)
 ABLATIONS = ("covg_no_projection", "covg_no_vicg", "covg_no_adp")
 
@@ -98,8 +97,6 @@ def policy(cfg: Config) -> tuple[Callable, Callable]:
         from .baselines import ppc as mod
     elif kind == "oracle":
         from .baselines import oracle as mod
-    elif kind == "mppi":
-        from .baselines import mppi as mod
     else:
         from .baselines import mpc_hc as mod
     return mod.init, mod.step

@@ -1,6 +1,6 @@
 """Judge controllers against the oracle and the peer on fresh seeds and harder scene sets.
 
-    python experiments/eval_controller.py [--scenes 200] [--seed 7] [--methods covg_mpc mppi oracle covg_mpc_paper]
+    python experiments/eval_controller.py [--scenes 200] [--seed 7] [--methods covg_mpc oracle covg_mpc_paper]
                                           [--sets paper random dense] [--steps 600] [--out out/eval]
 
 Scene sets (the generator's settings are never tuned here):
@@ -39,7 +39,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--scenes", type=int, default=200)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--steps", type=int, default=None)
-    ap.add_argument("--methods", nargs="+", default=["covg_mpc", "mppi", "oracle", "covg_mpc_paper"])
+    ap.add_argument("--methods", nargs="+", default=["covg_mpc", "oracle", "covg_mpc_paper"])
     ap.add_argument("--sets", nargs="+", default=["paper", "random", "dense"], choices=list(SETS))
     ap.add_argument("--out", default="out/eval")
     args = ap.parse_args(argv)
