@@ -34,7 +34,7 @@ import pytest
 from hypothesis import given, strategies as st
 
 from covg_jax import controller as ctl, export
-from covg_jax.config import config_from_dict, replace, resolve_config
+from covg_jax.config import replace, resolve_config
 from covg_jax.export import BundleError, config_hash
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -100,7 +100,7 @@ def check_load(d: Path, base: str, relevant: bool, must_load: bool = False, word
     assert export.arrays_hash(arrays) == man["content_sha256"], "accepted arrays that do not hash to the manifest's hash"
     disk = _disk_arrays(d)
     assert all(np.array_equal(arrays[n], disk[n]) and disk[n].dtype == np.float64 for n in export.PARAM_NAMES)
-    assert cfg == config_from_dict(man["config"])
+    assert cfg == export.manifest_config(man)  # the manifest config (a pre-guidance one read as covg_mpc_paper)
     if not relevant:
         assert all(np.array_equal(arrays[n], ORIG_ARRAYS[base][n]) for n in export.PARAM_NAMES)
         assert cfg == ORIG[base][1]
