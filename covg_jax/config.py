@@ -408,7 +408,7 @@ class MPPIConfig:
     num_samples: int = _f(256, ge=2)  # K sampled input sequences per step (sample 0: the shifted plan, 1: brake)
     horizon: int = _f(20, ge=1)  # prediction steps
     dt: float = _f(0.15, gt=0.0)  # prediction step (s); horizon * dt seconds of prediction
-    temperature: float = _f(0.1, gt=0.0)  # lambda of the exponential weights exp(-(J - J_min) / lambda)
+    temperature: float = _f(0.2, gt=0.0)  # lambda of the exponential weights exp(-(J - J_min) / lambda)
     noise_std: tuple[float, float, float, float] = _f((0.3, 0.5, 0.1, 0.1), length=4, ge=0.0)  # [v, omega, psi_dot, phi_dot]
     noise_knots: int = _f(6, ge=0)  # noise drawn at this many steps, linearly interpolated between (0: white per step)
     seed: int = _f(0, ge=0)  # PRNG key of the sampler, folded with the step count
@@ -417,8 +417,9 @@ class MPPIConfig:
     num_points: int = _f(36, ge=1)
     max_point_range: float = _f(4.0, gt=0.0)  # hits farther than this are ignored (m)
     # cost weights
-    w_feature: float = _f(1.0, ge=0.0)  # stage ||e~||^2 per second
-    w_terminal: float = _f(1.0, ge=0.0)  # terminal ||e~_H||^2
+    w_feature: float = _f(1.0, ge=0.0)  # stage ||e~||^p per second (p = feature_power)
+    w_terminal: float = _f(1.0, ge=0.0)  # terminal ||e~_H||^p
+    feature_power: float = _f(1.0, gt=0.0)  # the feature terms use ||e~||^feature_power (2: squared error)
     w_fov: float = _f(10.0, ge=0.0)  # stage squared FOV-box overshoot (scaled px) per second
     w_fov_count: float = _f(1.0, ge=0.0)  # per feature outside the FOV box, per second
     w_behind: float = _f(10.0, ge=0.0)  # per feature behind the camera, per second

@@ -51,11 +51,12 @@ METHODS: dict[str, Method] = {
         (("controller.q_theta", 0.0), ("controller.corridor_speed_limit", False), ("controller.adp.enabled", False)),
         "MPC-HC",
     ),
+    "mppi": Method("mppi", (), "MPPI (sampling MPC peer)"),
     "oracle": Method("oracle", (), "oracle (privileged)", privileged=True),
 }
 
 NAMES = tuple(METHODS)
-BASELINES = ("ibvs", "ibvs_depth_est", "ppc_ibvs", "mpc_hc")
+BASELINES = ("ibvs", "ibvs_depth_est", "ppc_ibvs", "mpc_hc", "mppi")
 REFERENCES = ("oracle",)
 ABLATIONS = ("covg_no_projection", "covg_no_vicg", "covg_no_adp")
 
@@ -97,6 +98,8 @@ def policy(cfg: Config) -> tuple[Callable, Callable]:
         from .baselines import ppc as mod
     elif kind == "oracle":
         from .baselines import oracle as mod
+    elif kind == "mppi":
+        from .baselines import mppi as mod
     else:
         from .baselines import mpc_hc as mod
     return mod.init, mod.step

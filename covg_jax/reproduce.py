@@ -35,8 +35,8 @@ from .config import Config, replace, resolve_config
 from .scene import scene_from_config, target_offset
 
 SIM_METHODS = ("covg_mpc", "covg_mpc_paper", "mpc_hc", "ppc_ibvs", "ibvs")
-ALL_METHODS = ("oracle", "covg_mpc", "covg_mpc_paper", "covg_no_projection", "covg_no_vicg", "covg_no_adp", "mpc_hc",
-               "ppc_ibvs", "ibvs", "ibvs_depth_est")
+ALL_METHODS = ("oracle", "covg_mpc", "covg_mpc_paper", "covg_no_projection", "covg_no_vicg", "covg_no_adp", "mppi",
+               "mpc_hc", "ppc_ibvs", "ibvs", "ibvs_depth_est")
 PAPER_SIM = {  # paper A section IV.A, Fig. 3b and text
     "covg_mpc": "converges smoothly, error ~0.34, reaches the target region",
     "covg_mpc_paper": "converges smoothly, error ~0.34, reaches the target region",

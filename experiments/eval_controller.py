@@ -39,7 +39,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--scenes", type=int, default=200)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--steps", type=int, default=None)
-    ap.add_argument("--methods", nargs="+", default=["covg_mpc", "oracle", "covg_mpc_paper"])
+    ap.add_argument("--methods", nargs="+", default=["covg_mpc", "oracle", "covg_mpc_paper", "mppi"])
     ap.add_argument("--sets", nargs="+", default=["paper", "random", "dense"], choices=list(SETS))
     ap.add_argument("--out", default="out/eval")
     args = ap.parse_args(argv)
