@@ -22,6 +22,15 @@ Backends (``QPSettings.backend``, static):
 * ``"qpax"``: ``qpax.solve_qp`` (interior point, while loop).
 * ``"jaxopt_osqp"``: ``jaxopt.OSQP`` (ADMM, while loop); imported lazily, its deprecation warning
   silenced on that import only.
+* ``"active_set"``: our dual active-set (Goldfarb-Idnani) solver, `covg_jax.qp_active_set`: one
+  H^{-1} per solve (plain jnp), then one working-set change per iteration as a rank-1 update of
+  the reduced inverse Hessian (no factorisation in the loop), a ``lax.while_loop`` bounded by
+  ``active_set_max_iter``, violated bounds on uncoupled variables (the MPC's slacks) activated in
+  bulk, and an x-space iterative refinement on the final working set: exact solutions (to
+  round-off) in float64 and float32.
+* ``"daqp"`` / ``"osqp"``: the daqp (dual active set) and osqp (ADMM + polish) C libraries called
+  through ``jax.pure_callback`` (sequential under vmap; test extras): reference peers, e.g. for a
+  closed loop driven by a C solver. Not exportable (`jax.export`) and not for sharded sweeps.
 
 Gradients (reverse mode only, ``jax.custom_vjp``): implicit differentiation of the KKT conditions
     H x + f + C^T z = 0,    z_i (C_i x - d_i) = 0
@@ -38,7 +47,8 @@ internally, so the H-gradient is symmetric.  ``diff="native"`` uses the backend'
 (qpax: its relaxed-KKT VJP with ``qpax_target_kappa``; jaxopt: its implicit diff) for comparison.
 Forward-mode (jvp/jacfwd) is not supported through a custom_vjp.
 
-Warm start: ``warm_x`` (e.g. the shifted previous MPC plan) is used by the ``"ipm"`` backend only,
+Warm start: ``warm_x`` (e.g. the shifted previous MPC plan) is used by the ``"ipm"`` backend only
+(and as the primal start of ``"osqp"``; ``"active_set"`` and ``"daqp"`` start cold),
 and only when ``settings.warm_start`` is True: it replaces the primal starting point x0 (slacks
 and duals are re-centred from it, see `_initial_point`).  Interior points gain little from warm
 starts; measure before relying on it.  ``"qpax"`` ignores it; ``"jaxopt_osqp"`` uses it as the
@@ -79,7 +89,7 @@ def status_name(code) -> str:
     return STATUS_NAMES.get(int(code), f"unknown({int(code)})")
 
 
-_BACKENDS = ("ipm", "qpax", "jaxopt_osqp")
+_BACKENDS = ("ipm", "qpax", "jaxopt_osqp", "active_set", "daqp", "osqp")
 _LINEAR_SOLVERS = ("chol_jnp", "chol_loop", "chol_lapack", "lu")
 
 
@@ -108,6 +118,17 @@ class QPSettings:
     diff: str = struct.field(pytree_node=False, default="kkt")
     qpax_target_kappa: float = struct.field(pytree_node=False, default=1e-7)
     osqp_check_infeasibility: bool = struct.field(pytree_node=False, default=False)
+    # active_set: cap on the working-set changes (0: 4 n + 20, see qp_active_set.max_iterations);
+    # max_iter is the interior point's iteration count and is not used by that backend
+    active_set_max_iter: int = struct.field(pytree_node=False, default=0)
+    # active_set under vmap: "sequential" solves the batch one problem after another (a loop inside
+    # the batched program: each problem stops at its own iteration count and the loop body stays
+    # unbatched, measured 2-3x faster per problem than batched on CPU), "vmap" batches the loop
+    # (runs to the slowest problem of the batch; for accelerators), "auto": sequential on CPU
+    active_set_batching: str = struct.field(pytree_node=False, default="auto")
+    # daqp / osqp (host callbacks): primal feasibility tolerance of daqp (its default), eps_abs =
+    # eps_rel of osqp (which then polishes: solutions exact to round-off once the active set is found)
+    host_tol: float = struct.field(pytree_node=False, default=1e-6)
 
     def replace_(self, **kw) -> "QPSettings":  # convenience alias of flax's .replace
         return self.replace(**kw)
@@ -535,7 +556,80 @@ def _jaxopt_run(H, f, C, d, warm_x, settings: QPSettings):
     return x, s, z, jnp.asarray(state.iter_num, jnp.int32)
 
 
-_FORWARD = {"ipm": _ipm_forward, "qpax": _qpax_forward, "jaxopt_osqp": _jaxopt_run}
+def _active_set_forward(H, f, C, d, warm_x, settings: QPSettings):
+    from . import qp_active_set
+
+    def fwd(H, f, C, d):
+        return qp_active_set.forward(H, f, C, d, linear_solver=settings.linear_solver, max_iter=settings.active_set_max_iter)
+
+    mode = settings.active_set_batching
+    if mode not in ("auto", "sequential", "vmap"):
+        raise ValueError(f"unknown active_set_batching {mode!r}; expected 'auto', 'sequential' or 'vmap'")
+    if mode == "sequential" or (mode == "auto" and jax.default_backend() == "cpu"):
+        fwd = jax.custom_batching.sequential_vmap(fwd)
+    return fwd(H, f, C, d)
+
+
+def _host_solution(H, f, C, d, x, z):
+    """(x, s, z) of a host solver: rows with a positive dual are active (s = 0, as the KKT VJP
+    expects), the other slacks d - C x clipped at 0."""
+    z = jnp.maximum(z, 0.0)
+    s = jnp.where(z > 0, 0.0, jnp.maximum(d - C @ x, 0.0))
+    return x, s, z
+
+
+def _daqp_host(H, f, C, d, settings: QPSettings):
+    import daqp
+    import numpy as np
+
+    H64, f64, C64, d64 = (np.array(a, np.float64, order="C") for a in (H, f, C, d))  # writable copies
+    m = d64.shape[0]
+    x, _, _, info = daqp.solve(H64, f64, C64, d64, np.full(m, -1e30), np.zeros(m, np.int32),
+                               primal_tol=settings.host_tol)
+    lam = np.asarray(info["lam"], np.float64)
+    return np.asarray(x, H.dtype), np.asarray(lam, H.dtype), np.asarray(info["iterations"], np.int32)
+
+
+def _osqp_host(H, f, C, d, warm_x, settings: QPSettings):
+    import numpy as np
+    import osqp
+    import scipy.sparse as sp
+
+    m = d.shape[0]
+    P = sp.csc_matrix(np.triu(np.asarray(H, np.float64)))
+    A = sp.csc_matrix(np.asarray(C, np.float64))
+    # copies: osqp 1.x keeps references to the CSC data (DESIGN.md)
+    solver = osqp.OSQP()
+    solver.setup(P, np.array(f, np.float64), A, np.full(m, -np.inf), np.array(d, np.float64), verbose=False,
+                 eps_abs=settings.host_tol, eps_rel=settings.host_tol, polishing=True, max_iter=max(settings.max_iter, 20000))
+    if warm_x is not None:
+        solver.warm_start(x=np.array(warm_x, np.float64))
+    res = solver.solve(raise_error=False)
+    x = np.nan_to_num(np.asarray(res.x, np.float64), nan=0.0)
+    y = np.nan_to_num(np.asarray(res.y, np.float64), nan=0.0)
+    return np.asarray(x, H.dtype), np.asarray(y, H.dtype), np.asarray(res.info.iter, np.int32)
+
+
+def _host_forward(H, f, C, d, warm_x, settings: QPSettings):
+    n, m = H.shape[0], d.shape[0]
+    shapes = (jax.ShapeDtypeStruct((n,), H.dtype), jax.ShapeDtypeStruct((m,), H.dtype), jax.ShapeDtypeStruct((), jnp.int32))
+    if settings.backend == "daqp":
+        cb = lambda H, f, C, d: _daqp_host(H, f, C, d, settings)  # noqa: E731
+        x, z, it = jax.pure_callback(cb, shapes, H, f, C, d, vmap_method="sequential")
+    else:
+        w = warm_x if (warm_x is not None and settings.warm_start) else None
+        if w is None:
+            cb = lambda H, f, C, d: _osqp_host(H, f, C, d, None, settings)  # noqa: E731
+            x, z, it = jax.pure_callback(cb, shapes, H, f, C, d, vmap_method="sequential")
+        else:
+            cb = lambda H, f, C, d, w: _osqp_host(H, f, C, d, w, settings)  # noqa: E731
+            x, z, it = jax.pure_callback(cb, shapes, H, f, C, d, w, vmap_method="sequential")
+    x, s, z = _host_solution(H, f, C, d, x, z)
+    return x, s, z, it
+
+
+_FORWARD = {"ipm": _ipm_forward, "qpax": _qpax_forward, "jaxopt_osqp": _jaxopt_run, "active_set": _active_set_forward,
+            "daqp": _host_forward, "osqp": _host_forward}
 
 
 # ----------------------------------------------------------------------------------------------
