@@ -59,6 +59,8 @@ def test_zero_faults_rollout_is_bit_identical():
     assert np.any(np.asarray(plain[0].u) != 0)  # the episode did something
 
 
+# slow: the batched twin of test_zero_faults_rollout_is_bit_identical
+@pytest.mark.slow
 def test_zero_faults_batch_is_bit_identical_and_config_faults_are_applied():
     params = ctl.init_params(IBVS, F64)
     sc = sweep.make_scenes(IBVS, 3, 4, fixed=False, dtype=F64)

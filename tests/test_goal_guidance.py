@@ -23,9 +23,10 @@ def _f64(tree):
 
 @pytest.fixture(scope="module")
 def x64():
+    before = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", True)
     yield
-    jax.config.update("jax_enable_x64", False)
+    jax.config.update("jax_enable_x64", before)  # restore: the suite runs in float64 (conftest)
 
 
 def test_base_goal_sees_s_star_for_every_heading(x64):

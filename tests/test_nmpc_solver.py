@@ -180,6 +180,8 @@ def test_classical_ibvs_decreases_exponentially(cfg):
     assert float(en[-1]) < 0.1 * float(en[0])
 
 
+# slow: all of paper B's reproduction at reduced size; its parts have their own tests here and in test_nmpc_iss
+@pytest.mark.slow
 def test_reproduce_quick_smoke(tmp_path):
     r = cli.reproduce(tmp_path, quick=True, runs=4)
     assert (tmp_path / "results.json").exists() and (tmp_path / "results.md").exists()

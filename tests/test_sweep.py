@@ -93,6 +93,8 @@ def test_sharded_equals_unsharded():
         assert diff <= tol, (field, diff)
 
 
+# slow: the CLI twice and a third seed; seed determinism of run_batch is in test_chunking_and_seed_determinism
+@pytest.mark.slow
 def test_same_seed_same_csv_different_seed_different_scenes(tmp_path):
     kw = dict(scenes=3, fixed=False, progress=False, plot_episodes=0)
     sweep.run_sweep(CFG, seed=5, out_dir=tmp_path / "a", **kw)
