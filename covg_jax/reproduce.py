@@ -35,8 +35,8 @@ from .config import Config, replace, resolve_config
 from .scene import scene_from_config, target_offset
 
 SIM_METHODS = ("covg_mpc", "covg_mpc_paper", "mpc_hc", "ppc_ibvs", "ibvs")
-ALL_METHODS = ("oracle", "covg_mpc", "covg_mpc_paper", "covg_no_projection", "covg_no_vicg", "covg_no_adp", "mppi",
-               "mpc_hc", "ppc_ibvs", "ibvs", "ibvs_depth_est")
+ALL_METHODS = ("oracle", "covg_mpc", "mppi", "covg_mpc_paper", "mpc_hc", "ppc_ibvs", "ibvs", "ibvs_depth_est",
+               "covg_no_projection", "covg_no_vicg", "covg_no_adp")
 PAPER_SIM = {  # paper A section IV.A, Fig. 3b and text
     "covg_mpc": "converges smoothly, error ~0.34, reaches the target region",
     "covg_mpc_paper": "converges smoothly, error ~0.34, reaches the target region",
@@ -163,7 +163,8 @@ def simulation(out: Path, steps: int | None = None, methods=SIM_METHODS, dtype=j
     (out / "table_simulation.md").write_text(table)
     (out / "table_simulation.json").write_text(json.dumps(results, indent=2) + "\n")
 
-    colours = {"covg_mpc": "tab:blue", "mpc_hc": "tab:orange", "ppc_ibvs": "tab:green", "ibvs": "tab:red"}
+    colours = {"covg_mpc": "tab:blue", "covg_mpc_paper": "tab:brown", "mpc_hc": "tab:orange", "ppc_ibvs": "tab:green", "ibvs": "tab:red",
+               "mppi": "tab:pink"}
     fig, ax = plt.subplots(figsize=(7, 6))
     scene0 = trajs[methods[0]][1]
     plots.draw_obstacles(ax, scene0)
@@ -262,6 +263,24 @@ def hardware(out: Path, reps: int = 100, steps: int | None = None, seed: int = 0
 # --------------------------------------------------------------------------------------------
 # 3. randomized comparison
 # --------------------------------------------------------------------------------------------
+def _write_random_tables(out: Path, rows, results: dict, base, scenes: int, seed: int, solvable, sc) -> str:
+    """table_random.md and .json of the methods done so far (written after every method)."""
+    header = ["method", "success % [95% CI]", "SPL", "success on oracle-solvable %", "collision %",
+              "lost / stall near goal / stall blocked / stall open / spin / timeout %", "FOV violation %",
+              "QP failures (% of solves)", "median RMSE px [95% CI]"]
+    table = markdown_table(header, rows)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table_random.md").write_text(table)
+    results["_config"] = {"dt": base.sim.dt, "horizon": base.controller.horizon, "steps": base.sim.steps, "scenes": scenes, "seed": seed,
+                          "oracle_solvable": int(np.sum(np.asarray(solvable) & np.asarray(sc.valid))),
+                          "oracle_unsolvable": int(np.sum(~np.asarray(solvable) & np.asarray(sc.valid)))}
+    table += (f"\nOracle-solvable scenes: {results['_config']['oracle_solvable']} of {int(np.sum(np.asarray(sc.valid)))} valid "
+              f"({results['_config']['oracle_unsolvable']} not solvable; they stay in every rate above).\n")
+    (out / "table_random.md").write_text(table)
+    (out / "table_random.json").write_text(json.dumps(results, indent=2) + "\n")
+    return table
+
+
 def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: int = 1, methods=ALL_METHODS,
                dtype=jnp.float32, progress: bool = True, full_rate: bool = False) -> dict:
     import matplotlib
@@ -327,19 +346,7 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
                      " / ".join(f"{100 * sc_[f'reason_{k}_rate']:.1f}" for k in REASON_COLUMNS),
                      pct(r["fov_violation"]), f"{100 * r['qp_failure']['rate']:.2f}" if uses_qp else "n/a",
                      f"{med:.1f} [{lo:.1f}, {hi:.1f}]"])
-    header = ["method", "success % [95% CI]", "SPL", "success on oracle-solvable %", "collision %",
-              "lost / stall near goal / stall blocked / stall open / spin / timeout %", "FOV violation %",
-              "QP failures (% of solves)", "median RMSE px [95% CI]"]
-    table = markdown_table(header, rows)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "table_random.md").write_text(table)
-    results["_config"] = {"dt": base.sim.dt, "horizon": base.controller.horizon, "steps": base.sim.steps, "scenes": scenes, "seed": seed,
-                          "oracle_solvable": int(np.sum(np.asarray(solvable) & np.asarray(sc.valid))),
-                          "oracle_unsolvable": int(np.sum(~np.asarray(solvable) & np.asarray(sc.valid)))}
-    table += (f"\nOracle-solvable scenes: {results['_config']['oracle_solvable']} of {int(np.sum(np.asarray(sc.valid)))} valid "
-              f"({results['_config']['oracle_unsolvable']} not solvable; they stay in every rate above).\n")
-    (out / "table_random.md").write_text(table)
-    (out / "table_random.json").write_text(json.dumps(results, indent=2) + "\n")
+        table = _write_random_tables(out, rows, results, base, scenes, seed, solvable, sc)  # after every method: nothing computed is lost
 
     fig, ax = plt.subplots(figsize=(10, 4))
     keys_ = ("success", "collision", "stall", "fov_violation")

@@ -107,6 +107,9 @@ def _same_leaves(a, b) -> bool:
     return len(la) == len(lb) and all(np.asarray(x).dtype == np.asarray(y).dtype and np.array_equal(x, y) for x, y in zip(la, lb))
 
 
+# slow: each case resumes a training run (its fixture trains one, ~80 s on 2 cores); the resume
+# equality itself is also tested by test_train.py::test_resume_equals_uninterrupted
+@pytest.mark.slow
 @pytest.mark.parametrize("when, nth, resumes_from", [
     ("after", 1, 2),  # killed right after checkpoint 2 was written: its curve rows must survive (they were lost)
     ("before", 2, 2),  # killed while checkpoint 4 was being written: resume from 2, later rows redone, none doubled

@@ -107,7 +107,7 @@ def test_vmapped_jitted_rollout_inputs_finite_and_bounded():
     assert np.all(np.asarray(traj.info.qp_status) <= qp.MAX_ITER)
 
 
-@pytest.mark.parametrize("variant", ["desired", "mean"])
+@pytest.mark.parametrize("variant", ["desired", pytest.param("mean", marks=pytest.mark.slow)])
 def test_interaction_variants_run(variant):
     cfg = replace(CFG, **{"camera.interaction": variant})
     scene = jax.tree_util.tree_map(lambda a: a[0], sample_scenes(jax.random.PRNGKey(5), cfg, 2, DT))

@@ -105,6 +105,8 @@ def test_same_seed_same_csv_different_seed_different_scenes(tmp_path):
     assert not np.allclose(np.asarray(s5.start_state), np.asarray(s6.start_state))
 
 
+# slow: three sweeps, one interrupted in the middle (~85 s on 2 cores)
+@pytest.mark.slow
 def test_interrupted_sweep_leaves_previous_outputs_or_none(tmp_path, monkeypatch):
     from covg_jax import plots
 
