@@ -66,7 +66,6 @@ from jax import Array
 
 from .. import camera
 from .. import controller as ctl
-from .. import depth
 from .. import kinematics as kin
 from .. import lidar, mpc
 from ..config import Config
@@ -75,19 +74,10 @@ from .mpc_hc import sector_points, to_world
 
 
 @struct.dataclass
-class MPPIState:
-    """Online state: the fields of ``common.BaselineState`` (so ``common`` helpers apply), the MPPI
-    plan on its own grid, the world estimate of the target points and the sampler's key."""
+class MPPIState(common.BaselineState):
+    """Online state: ``common.BaselineState`` (so ``common`` helpers apply; ``plan`` is the MPPI
+    plan on its own grid, step mppi.dt), the world estimate of the target points and the sampler's key."""
 
-    depth: depth.DepthEstimate
-    u_last: Array  # (4,)
-    s_prev: Array  # (8,)
-    visible_prev: Array  # (4,)
-    state_prev: Array  # (5,)
-    has_prev: Array  # bool
-    plan: Array  # (mppi.horizon, 4) the last plan, step mppi.dt
-    plan_ok: Array  # bool
-    step: Array  # int32
     wP: Array  # (3, 4) world estimate of the target points
     wP_ok: Array  # (4,) bool: point seen at least once
     key: Array  # PRNG key of the sampler (folded with ``step``)
