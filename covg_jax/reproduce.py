@@ -270,7 +270,6 @@ def _write_random_tables(out: Path, rows, results: dict, base, scenes: int, seed
               "QP failures (% of solves)", "median RMSE px [95% CI]"]
     table = markdown_table(header, rows)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table_random.md").write_text(table)
     results["_config"] = {"dt": base.sim.dt, "horizon": base.controller.horizon, "steps": base.sim.steps, "scenes": scenes, "seed": seed,
                           "oracle_solvable": int(np.sum(np.asarray(solvable) & np.asarray(sc.valid))),
                           "oracle_unsolvable": int(np.sum(~np.asarray(solvable) & np.asarray(sc.valid)))}
