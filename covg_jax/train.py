@@ -559,7 +559,10 @@ def _buffer_template(cfg: Config, tc: TrainConfig, dtype) -> Slot:
     from .scene import scene_from_config
 
     sc = jax.tree_util.tree_map(lambda a: a[None], scene_from_config(cfg, dtype))
-    return initial_slots(cfg, ctl.init_params(cfg, dtype), sc, jax.random.PRNGKey(0))
+    # shapes only: evaluated abstractly, so a resume does not run the slot setup op by op (300 tiny
+    # eager compilations, ~20 s on 2 cores)
+    shapes = jax.eval_shape(lambda s, k: initial_slots(cfg, ctl.init_params(cfg, dtype), s, k), sc, jax.random.PRNGKey(0))
+    return jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype), shapes)
 
 
 def cached_buffers(cfg: Config, tc: TrainConfig, out: Path) -> tuple[Slot, Slot]:

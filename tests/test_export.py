@@ -160,6 +160,10 @@ def _recorded_episode(steps=12):
     return params, scene, traj
 
 
+# the sensor model jitted once (op by op it compiles a few hundred tiny programs)
+_sense = jax.jit(functools.partial(sim.sense, CFG))
+
+
 @pytest.mark.parametrize("use_function", [False, True], ids=["parameter-path", "serialized-function"])
 def test_bundle_reproduces_training_side_inputs(tmp_path_factory, use_function):
     params, scene, traj = _recorded_episode()
@@ -174,7 +178,7 @@ def test_bundle_reproduces_training_side_inputs(tmp_path_factory, use_function):
     errs = []
     for k in range(n):
         x = np.asarray(traj.states[k])
-        obs, _ = sim.sense(CFG, scene, traj.states[k], jnp.asarray(k * CFG.sim.dt), jax.random.PRNGKey(k))
+        obs, _ = _sense(scene, traj.states[k], jnp.asarray(k * CFG.sim.dt), jax.random.PRNGKey(k))
         u = oc.step(np.asarray(obs.s), x[3:], timestamp=100.0 + k * CFG.sim.dt, base_pose=x[:3],
                     lidar_ranges=np.asarray(obs.lidar.ranges), visible=np.asarray(obs.visible))
         errs.append(np.max(np.abs(u - np.asarray(traj.u[k]))))
@@ -185,7 +189,7 @@ def test_bundle_reproduces_training_side_inputs(tmp_path_factory, use_function):
     assert not np.allclose(P_risk, np.asarray(jax.scipy.linalg.expm(params.critic.L_risk)), atol=1e-10)
     # reset starts a new episode: the first input again
     oc.reset()
-    obs, _ = sim.sense(CFG, scene, traj.states[0], jnp.zeros(()), jax.random.PRNGKey(0))
+    obs, _ = _sense(scene, traj.states[0], jnp.zeros(()), jax.random.PRNGKey(0))
     x = np.asarray(traj.states[0])
     u0 = oc.step(np.asarray(obs.s), x[3:], timestamp=0.0, base_pose=x[:3], lidar_ranges=np.asarray(obs.lidar.ranges))
     np.testing.assert_allclose(u0, np.asarray(traj.u[0]), atol=1e-6)

@@ -49,14 +49,25 @@ def ibvs_rollout(fp):
 # --------------------------------------------------------------------------------------------
 # zero faults == the fault-free program, bit for bit
 # --------------------------------------------------------------------------------------------
-def test_zero_faults_rollout_is_bit_identical():
-    """CoVG-MPC, one rollout (IBVS is checked batched below, every method in the slow test)."""
-    cfg = controllers.configure(IBVS, "covg_mpc")
+def _zero_faults_rollout_is_bit_identical(method):
+    cfg = controllers.configure(IBVS, method)
     params = ctl.init_params(cfg, F64)
     plain = sim.rollout(cfg, params, SCENE, KEY, STEPS)
     zero = sim.rollout(cfg, params, SCENE, KEY, STEPS, ZERO)
     assert leaves_equal(plain, zero)
     assert np.any(np.asarray(plain[0].u) != 0)  # the episode did something
+
+
+def test_zero_faults_rollout_is_bit_identical():
+    """One IBVS rollout: the faults act in the simulator (sense, actuate), not in the controller,
+    so the cheapest controller checks the plumbing; CoVG-MPC in the slow twin below."""
+    _zero_faults_rollout_is_bit_identical("ibvs")
+
+
+# slow: two float64 CoVG-MPC rollout compilations (~100 s on 2 cores)
+@pytest.mark.slow
+def test_zero_faults_covg_rollout_is_bit_identical():
+    _zero_faults_rollout_is_bit_identical("covg_mpc")
 
 
 # slow: the batched twin of test_zero_faults_rollout_is_bit_identical

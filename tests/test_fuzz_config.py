@@ -147,8 +147,10 @@ VALUES = st.recursive(
     lambda kids: st.one_of(st.lists(kids, max_size=6), st.dictionaries(st.text(max_size=6), kids, max_size=4)),
     max_leaves=12,
 )
+# YAML folds the Unicode line breaks NEL, LS and PS inside a key into a space when a dumped file is
+# read back (allow_unicode writes them raw), so the loader never sees such a key: not drawn
 KEY_NAMES = st.one_of(
-    st.text(max_size=10),
+    st.text(alphabet=st.characters(blacklist_characters="\x85\u2028\u2029", blacklist_categories=("Cs",)), max_size=10),
     st.sampled_from(["camera", "robot", "lidar", "scene", "controller", "sim", "faults", "fx", "horizon", "Horizon",
                      "horizon ", "obstacles", "kind", "qp", "adp", "vicg", "random", "motion", "1", "null", "<<"]),
     st.integers(-3, 3), st.booleans(), st.none(),
