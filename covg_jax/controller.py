@@ -296,9 +296,12 @@ def prepare(
     U_bar = jax.vmap(lambda u: jnp.clip(u, limits.u_min, limits.u_max))(U_bar)
     goal_terms = {}
     if gc.mode == "goal":
+        # D5: the target moves with the virtual goal (a translating marker moves its viewing pose alike)
+        v_target = jnp.where(use_goal, gc.feature_feedforward, 0.0) * jnp.concatenate([goal_v, jnp.zeros(1, dtype)])
         goal_terms = dict(v_ref=gd.v_ref, q_speed=gc.q_speed * use_goal.astype(dtype),
                           heading_scale=jnp.where(use_goal, gd.heading_weight, 1.0),
-                          base_tracking=gc.base_tracking)
+                          base_tracking=gc.base_tracking,
+                          target_velocity=v_target if gc.feature_feedforward > 0 else None)
     prob = mpc.assemble(
         cfg, K, geom, limits, x, s, Z_qp, visible, s_star, theta_ref, cstate.u_last, U_bar, P_track, Z_star, corridor_margin=clr.m_c,
         **goal_terms,

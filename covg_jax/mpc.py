@@ -15,7 +15,8 @@ A_i = L(s_bar_i, Z_bar_i) J_C(x_bar_i) for i = 0..H. The features are then affin
 
 Costs (feature errors in units of ``pixel_scale`` pixels: e~ = e / pixel_scale):
 
-* tracking, i = 0..H-1 (eq. 24-25): || A~_i u_i + K e~_{k+i|k} ||^2_{W_eff,i}. Decision (DESIGN.md):
+* tracking, i = 0..H-1 (eq. 24-25): || A~_i u_i + d~_i + K e~_{k+i|k} ||^2_{W_eff,i}, with d_i the
+  feature drift of a moving target (``target_velocity``, docs/controller.md D5; 0 for a static one). Decision (DESIGN.md):
   the reference rate s_dot_ref = -K e uses the *predicted* error e_{k+i|k} = e_k + T_{s,i} U, not a
   fixed e_k, so the MPC keeps reducing the error along the horizon; the cost stays quadratic in U.
 * heading (eq. 42, T_theta, b_theta): beta * (theta_{k+i+1} - theta_ref)^2, with
@@ -61,6 +62,7 @@ class Prediction:
     s: Array  # (H+1, 8) nominal features
     Z: Array  # (H+1, 4) nominal depths
     A: Array  # (H+1, 8, 4) feature Jacobians (pixel units)
+    drift: Array  # (H+1, 8) feature rates caused by the target's own motion (pixels/s; 0 for a static target)
 
 
 @struct.dataclass
@@ -84,30 +86,41 @@ def back_project(K: camera.Intrinsics, s: Array, Z: Array) -> Array:
 
 
 def predict(
-    cfg: Config, K: camera.Intrinsics, geom: kin.Geometry, limits: kin.Limits, state: Array, s: Array, Z: Array, U_bar: Array
+    cfg: Config, K: camera.Intrinsics, geom: kin.Geometry, limits: kin.Limits, state: Array, s: Array, Z: Array, U_bar: Array,
+    target_velocity: Array | None = None,
 ) -> Prediction:
-    """Roll the nominal plan U_bar (H, 4) out and evaluate features and A along it."""
+    """Roll the nominal plan U_bar (H, 4) out and evaluate features and A along it.
+
+    ``target_velocity`` (3,), world frame: the target's estimated translation rate. The
+    back-projected points then move with it along the horizon (constant velocity) and
+    ``drift`` holds the feature rates this motion causes at each nominal pose (the partial
+    derivative of s w.r.t. time in s_dot = A u + ds/dt). None: a static target (paper A)."""
     dt = cfg.sim.dt
     cP0 = back_project(K, s, Z)
     wMc0 = kin.camera_pose(state, geom)
     wP = wMc0[:3, :3] @ cP0 + wMc0[:3, 3:4]
+    v_t = jnp.zeros(3, s.dtype) if target_velocity is None else jnp.asarray(target_velocity, s.dtype)
 
     def roll(x, u):
         return kin.integrate(x, u, dt, limits), x
 
     x_last, xs = jax.lax.scan(roll, state, U_bar)
     states = jnp.concatenate([xs, x_last[None]], axis=0)
+    times = dt * jnp.arange(states.shape[0], dtype=s.dtype)
 
-    def at(x):
-        cP = kin.points_in_camera(x, geom, wP)
-        Zi = jnp.maximum(cP[2], cfg.camera.min_depth)
-        si = camera.project(K, cP, cfg.camera.min_depth).s
-        return si, Zi, kin.feature_jacobian(K, x, geom, si, Zi)
+    def at(x, t):
+        def pixels(tt):
+            cP = kin.points_in_camera(x, geom, wP + tt * v_t[:, None])
+            return camera.project(K, cP, cfg.camera.min_depth).s, cP[2]
 
-    S, Zs, A = jax.vmap(at)(states)
+        (si, zi), (ds, _) = jax.jvp(pixels, (t,), (jnp.ones_like(t),))
+        Zi = jnp.maximum(zi, cfg.camera.min_depth)
+        return si, Zi, kin.feature_jacobian(K, x, geom, si, Zi), ds
+
+    S, Zs, A, drift = jax.vmap(at)(states, times)
     # step 0 is the measurement itself
     S = S.at[0].set(s)
-    return Prediction(states=states, s=S, Z=Zs, A=A)
+    return Prediction(states=states, s=S, Z=Zs, A=A, drift=drift)
 
 
 def _stack_T(A: Array, dt: float) -> Array:
@@ -141,6 +154,7 @@ def assemble(
     q_speed: float = 0.0,
     heading_scale: Array | float = 1.0,
     base_tracking: float = 1.0,
+    target_velocity: Array | None = None,
 ) -> QPProblem:
     """Build the QP (eq. 41-42) for one control step. ``U_bar`` is (H, 4).
 
@@ -148,14 +162,16 @@ def assemble(
     (v_i - v_ref)^2; ``heading_scale`` multiplies Q_theta; ``base_tracking`` scales the base
     columns (v, omega) of the feature-tracking and terminal costs (1: eq. 24 and 38 as printed;
     0: the features are servoed by the gimbal while the base follows the guidance). The FOV rows
-    always use the full prediction."""
+    always use the full prediction. ``target_velocity`` (3,, world): a moving target's estimated
+    velocity (D5): the prediction carries the target along and the tracking residual gains the
+    feature drift it causes, r_i = A~_i u_i + d~_i + K e~_{k+i|k} (None: static, as printed)."""
     c = cfg.controller
     Hh = c.horizon
     nU = 4 * Hh
     dt = cfg.sim.dt
     dtype = s.dtype
     ps = c.pixel_scale
-    pred = predict(cfg, K, geom, limits, state, s, Z, U_bar)
+    pred = predict(cfg, K, geom, limits, state, s, Z, U_bar, target_velocity)
     A = pred.A
     if cfg.camera.interaction != "current":
         # ViSP variants: the desired (L*) or mean interaction matrix, with the current J_C
@@ -191,7 +207,7 @@ def assemble(
     # with the base columns scaled out, the nominal base inputs' feature rates stay in the residual
     # (the gimbal servo anticipates the planned base motion: real-time iteration on U_bar)
     base_rate = jnp.einsum("ikc,ic->ik", A_s * jnp.asarray([1.0 - base_tracking, 1.0 - base_tracking, 0.0, 0.0], dtype), U_bar)
-    h = c.gain_k * e_off[:Hh] + base_rate
+    h = c.gain_k * e_off[:Hh] + base_rate + pred.drift[:Hh] / ps
     Q = jnp.einsum("ikn,ikl,ilm->nm", G, W_eff, G)
     g = jnp.einsum("ikn,ikl,il->n", G, W_eff, h)
 
