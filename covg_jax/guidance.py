@@ -34,6 +34,7 @@ fed forward: v_ref += feedforward * max(v_g . heading, 0) cos(err)^+ .
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from flax import struct
 from jax import Array
@@ -82,6 +83,26 @@ def segment_blocked(points_w: Array, hit: Array, a: Array, b: Array, rho: float)
     return jnp.clip((rho - dmin) / rho, 0.0, 1.0)
 
 
+def admissible_goal(points_w: Array, hit: Array, g: Array, rho: float, iterations: int = 3) -> Array:
+    """The goal pushed out of the rho-discs of the scan points (a few projection steps, each away
+    from the nearest hit point to distance rho): where the base may stand. A moving target can
+    carry its viewing pose into an obstacle's safety band; standing at the nearest admissible point
+    costs little image error (a lateral offset changes only the viewing angle, a fraction of a
+    pixel on the hardware passage, experiments/hardware_bound.py), while steering at the inadmissible
+    goal kept the base grinding along the band's edge with a short free distance (D6)."""
+
+    def push(gg, _):
+        rel = gg[None] - points_w
+        dist = jnp.sqrt(jnp.sum(rel * rel, -1) + 1e-12)
+        dist = jnp.where(hit, dist, jnp.inf)
+        j = jnp.argmin(dist)
+        out = points_w[j] + rho * rel[j] / dist[j]
+        return jnp.where(dist[j] < rho, out, gg), None
+
+    g_adm, _ = jax.lax.scan(push, g, None, length=iterations)
+    return g_adm
+
+
 def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Array, theta_target: Array, prev_choice: Array,
           have_prev: Array, safety_radius: float, lidar_half_fov: float, v_max: float, pan_max: float,
           goal_velocity: Array | None = None) -> GuidanceOutput:
@@ -95,6 +116,8 @@ def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Arra
     R = jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
     pts = points_b @ R.T + p[None]
     rho = safety_radius + cfg.margin  # for the way from an end point to the goal
+    if cfg.admissible_goal:
+        g = admissible_goal(pts, hit, g, rho)
     Kc = cfg.num_headings
     beta = th + jnp.arange(Kc, dtype=dtype) * (2 * jnp.pi / Kc)
     beta = wrap(beta)

@@ -10,12 +10,13 @@ os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_p
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from covg_jax import controller as ctl, sim, sweep  # noqa: E402
+from covg_jax import controller as ctl, controllers, sim, sweep  # noqa: E402
 from covg_jax.config import replace, resolve_config  # noqa: E402
 
 
-def main(steps: int, n: int) -> None:
+def main(steps: int, n: int, method: str = "covg_mpc") -> None:
     cfg = replace(resolve_config("paper_sim"), **{"sim.steps": steps, "sim.chunk_size": 4, "lidar.num_beams": 61})
+    cfg = controllers.configure(cfg, method)
     # same per-device batch (2 scenes) on one device and on two: bitwise-equal results expected
     cfg1 = replace(cfg, **{"sim.chunk_size": 2})
     assert len(jax.devices()) == 2, jax.devices()
@@ -30,4 +31,4 @@ def main(steps: int, n: int) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]), int(sys.argv[2]))
+    main(int(sys.argv[1]), int(sys.argv[2]), *sys.argv[3:4])

@@ -163,3 +163,31 @@ def test_leaves_a_wall_it_stopped_at_without_spinning():
         run = run + 1 if s_ else 0
         longest = max(longest, run)
     assert longest * cfg.sim.dt <= 2.0, longest * cfg.sim.dt
+
+
+# ---- D6: the admissible goal ----------------------------------------------------------------
+@settings(max_examples=40, deadline=None)
+@given(gx=st.floats(-1.0, 1.0), gy=st.floats(-1.0, 1.0))
+def test_admissible_goal_single_point(gx, gy):
+    """A goal inside a point's rho-disc moves radially to its edge; a goal outside stays put."""
+    pts = jnp.asarray([[0.0, 0.0], [5.0, 5.0]], jnp.float64)
+    hit = jnp.asarray([True, False])  # the second point is not a hit: ignored
+    g = jnp.asarray([gx, gy], jnp.float64)
+    rho = 0.65
+    out = np.asarray(guidance.admissible_goal(pts, hit, g, rho))
+    r = float(np.hypot(gx, gy))
+    if r >= rho:
+        np.testing.assert_array_equal(out, np.asarray(g))
+    elif r > 1e-3:
+        np.testing.assert_allclose(np.linalg.norm(out), rho, rtol=1e-9)
+        np.testing.assert_allclose(out / rho, np.asarray(g) / r, atol=1e-9)  # same direction
+
+
+def test_admissible_goal_leaves_a_wall_band_on_its_own_side():
+    """Goal 0.3 m in front of a wall of scan points: it ends rho in front of the wall, laterally in place."""
+    ys = jnp.linspace(-2.0, 2.0, 81, dtype=jnp.float64)
+    pts = jnp.stack([jnp.full_like(ys, 1.0), ys], 1)
+    hit = jnp.ones(81, bool)
+    out = np.asarray(guidance.admissible_goal(pts, hit, jnp.asarray([0.7, 0.12], jnp.float64), 0.65))
+    d = np.min(np.linalg.norm(np.asarray(pts) - out[None], axis=1))
+    assert d >= 0.65 - 2e-3 and out[0] < 0.7 and abs(out[1] - 0.12) < 0.05

@@ -11,22 +11,30 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import controller as ctl, sim, sweep
+from covg_jax import controller as ctl, controllers, sim, sweep
 from covg_jax.config import replace, resolve_config
 
 CFG = replace(resolve_config("paper_sim"), **{"sim.steps": 30, "sim.chunk_size": 3, "lidar.num_beams": 61})
 
 
-def test_chunking_and_seed_determinism():
-    params = ctl.init_params(CFG)
-    scenes = sweep.make_scenes(CFG, 7, 3, fixed=False)
+# chunking and sharding are properties of the harness (sim.run_batch), not of the controller: the
+# fast suite checks them with IBVS (a cheap compile), the slow one with CoVG-MPC as well
+HARNESS_METHODS = ["ibvs", pytest.param("covg_mpc", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("method", HARNESS_METHODS)
+def test_chunking_and_seed_determinism(method):
+    cfg = controllers.configure(CFG, method)
+    params = ctl.init_params(cfg)
+    scenes = sweep.make_scenes(cfg, 7, 3, fixed=False)
     keys = jax.random.split(jax.random.PRNGKey(1), 7)
-    a = sim.run_batch(CFG, params, scenes, keys)
-    b = sim.run_batch(replace(CFG, **{"sim.chunk_size": 7}), params, scenes, keys)
+    a = sim.run_batch(cfg, params, scenes, keys)
+    b = sim.run_batch(replace(cfg, **{"sim.chunk_size": 7}), params, scenes, keys)
     for f in ("rmse_px", "min_clearance_m", "path_length_m", "steps"):
         np.testing.assert_allclose(np.asarray(getattr(a, f), float), np.asarray(getattr(b, f), float), rtol=1e-5, atol=1e-6)
-    again = sim.run_batch(CFG, params, sweep.make_scenes(CFG, 7, 3, fixed=False), keys)
+    again = sim.run_batch(cfg, params, sweep.make_scenes(cfg, 7, 3, fixed=False), keys)
     np.testing.assert_array_equal(np.asarray(a.rmse_px), np.asarray(again.rmse_px))
+    assert np.any(np.asarray(a.path_length_m) > 0)  # the episodes moved
 
 
 def test_events_freeze_a_finished_episode():
@@ -79,10 +87,11 @@ def test_sweep_writes_csv_summary_and_figures(tmp_path):
 
 
 @pytest.mark.timeout(600)
-def test_sharded_equals_unsharded():
+@pytest.mark.parametrize("method", HARNESS_METHODS)
+def test_sharded_equals_unsharded(method):
     script = Path(__file__).with_name("sharded_check.py")
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    out = subprocess.run([sys.executable, str(script), "12", "4"], capture_output=True, text=True, timeout=540, env=env)
+    out = subprocess.run([sys.executable, str(script), "12", "4", method], capture_output=True, text=True, timeout=540, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["devices"] == 2
