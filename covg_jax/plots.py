@@ -2,18 +2,27 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Circle, Polygon  # noqa: E402
 
 from . import camera, kinematics as kin, lidar  # noqa: E402
 from .config import Config  # noqa: E402
 from .scene import Scene, target_points_at  # noqa: E402
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _scan(scene: Scene, base_pose, lidar_cfg) -> lidar.LidarScan:
+    """The noise-free scan as one jitted program (op by op it compiled ~150 tiny programs, ~8 s)."""
+    return lidar.scan(scene, base_pose, lidar_cfg, None)
 
 
 def draw_obstacles(ax, scene: Scene, color="0.35") -> None:
@@ -72,7 +81,7 @@ def show_scene(cfg: Config, scene: Scene, out: str | Path, title: str = "") -> P
     import jax.numpy as jnp
 
     state = np.asarray(scene.start_state, float)
-    scan = lidar.scan(scene, jnp.asarray(state[:3], scene.start_state.dtype), cfg.lidar)
+    scan = _scan(scene, jnp.asarray(state[:3], scene.start_state.dtype), cfg.lidar)
     K = camera.Intrinsics.from_config(cfg.camera, scene.start_state.dtype)
     geom = kin.Geometry.from_config(cfg.robot, scene.start_state.dtype)
     P = target_points_at(scene, jnp.asarray(0.0, scene.start_state.dtype))
@@ -312,7 +321,7 @@ def worst_episodes(cfg: Config, scenes: Scene, trajs, titles: list[str], out: st
         ax.plot(X[0, 0], X[0, 1], "o", color="k", ms=3)
         xe = X[-1]
         draw_robot(ax, cfg, xe)
-        draw_lidar(ax, xe, lidar.scan(sc, np.asarray(xe[:3]), cfg.lidar, None), every=1000)
+        draw_lidar(ax, xe, _scan(sc, jnp.asarray(xe[:3], sc.start_state.dtype), cfg.lidar), every=1000)
         last = max(n - 2, 0)
         th_ref = float(np.asarray(tr.info.theta_ref)[last])
         if np.isfinite(th_ref):
