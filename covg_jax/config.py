@@ -459,6 +459,7 @@ class GuidanceConfig:
     use_goal_depth: bool = True  # the QP's depths from the goal estimate (else depth.py's estimate)
     goal_velocity_tau: float = _f(0.5, gt=0.0)  # s: low-pass time constant of the goal's velocity estimate
     feedforward: float = _f(1.0, ge=0.0, le=1.0)  # share of the goal's velocity fed forward into v_ref (moving targets)
+    noise_sigmas: float = _f(3.0, ge=0.0)  # r_f grows by this many lidar.range_noise_std for the guidance and corridor (D7)
     admissible_goal: bool = True  # steer to the goal pushed out of the scan points' r_f + margin discs (D6)
     feature_feedforward: float = _f(1.0, ge=0.0, le=1.0)  # share of the goal's velocity carried into the QP's feature prediction (D5)
 

@@ -233,7 +233,10 @@ def prepare(
 
     # 3. margins and risk factor
     A0 = kin.feature_jacobian(K, x, geom, s, Z)
-    clr = lidar.clearances(scan, cfg.robot.safety_radius, cfg.lidar.corridor_half_width, cfg.lidar.max_range)
+    # D7: the default controller keeps a range-noise margin on r_f (0 for a noise-free lidar)
+    r_plan = cfg.robot.safety_radius + (c.guidance.noise_sigmas * cfg.lidar.range_noise_std if c.guidance.mode == "goal" else 0.0)
+    half_width = max(cfg.lidar.corridor_half_width, r_plan) if c.guidance.mode == "goal" else cfg.lidar.corridor_half_width
+    clr = lidar.clearances(scan, r_plan, half_width, cfg.lidar.max_range)
     m = adp.margins(s, K.width, K.height, cfg.camera.border_px, A0[:, 2:], cstate.u_last, limits.u_min, limits.u_max, clr.d_min, c.adp.obstacle_scale)
     kappa = adp.risk_factor(params.rbf, m)
     e = (s - s_star) / ps
@@ -276,7 +279,7 @@ def prepare(
         fresh = gest.ok & cstate.goal_have & jnp.all(jnp.isfinite(v_meas))
         goal_v = jnp.where(fresh, (1.0 - a) * cstate.goal_v + a * v_meas, cstate.goal_v)
         gd = guidance.guide(gc, x[:3], g_xy, scan.points, scan.hit, theta_t, cstate.guide_choice, cstate.has_prev,
-                            cfg.robot.safety_radius, 0.5 * math.radians(cfg.lidar.fov_deg), cfg.robot.v_max, cfg.robot.pan_max,
+                            r_plan, 0.5 * math.radians(cfg.lidar.fov_deg), cfg.robot.v_max, cfg.robot.pan_max,
                             goal_velocity=goal_v)
     else:  # paper A as printed: VICG only; the goal fields are carried unchanged
         z0 = jnp.zeros((), dtype)

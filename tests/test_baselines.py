@@ -207,7 +207,8 @@ def test_mpc_hc_reports_an_infeasible_start_and_stops_the_base():
     assert float(u[0]) == 0.0 and float(u[1]) == 0.0
 
 
-@pytest.mark.parametrize("name", ["ibvs", "ibvs_depth_est", "ppc_ibvs", "mpc_hc"])
+# mpc_hc in the slow tier: two more mpc_hc tests below compile its closed loop in the fast suite
+@pytest.mark.parametrize("name", ["ibvs", "ibvs_depth_est", "ppc_ibvs", pytest.param("mpc_hc", marks=pytest.mark.slow)])
 def test_every_baseline_runs_in_the_harness(name):
     cfg = controllers.configure(replace(CFG, **{"lidar.num_beams": 61}), name)
     sc = scene_from_config(cfg, jnp.float64)

@@ -164,7 +164,8 @@ def _recorded_episode(steps=12):
 _sense = jax.jit(functools.partial(sim.sense, CFG))
 
 
-@pytest.mark.parametrize("use_function", [False, True], ids=["parameter-path", "serialized-function"])
+# the parameter path in the slow tier: tests/test_guard.py drives OnlineController on it in the fast suite
+@pytest.mark.parametrize("use_function", [pytest.param(False, marks=pytest.mark.slow), True], ids=["parameter-path", "serialized-function"])
 def test_bundle_reproduces_training_side_inputs(tmp_path_factory, use_function):
     params, scene, traj = _recorded_episode()
     d = tmp_path_factory.getbasetemp() / "repro_bundle"

@@ -191,3 +191,21 @@ def test_admissible_goal_leaves_a_wall_band_on_its_own_side():
     out = np.asarray(guidance.admissible_goal(pts, hit, jnp.asarray([0.7, 0.12], jnp.float64), 0.65))
     d = np.min(np.linalg.norm(np.asarray(pts) - out[None], axis=1))
     assert d >= 0.65 - 2e-3 and out[0] < 0.7 and abs(out[1] - 0.12) < 0.05
+
+
+def test_noise_margin_grows_r_f_by_the_lidar_noise_only_in_the_default_controller():
+    """D7: r_f + noise_sigmas * lidar.range_noise_std for the guidance and the corridor rows."""
+    hw = resolve_config("hardware")
+    sc = scene_from_config(hw, jnp.float64)
+    obs, _ = sim.sense(hw, sc, sc.start_state, jnp.zeros((), jnp.float64), jax.random.PRNGKey(0))
+
+    def d_min(cfg):
+        params = ctl.init_params(cfg, jnp.float64)
+        st = ctl.init_state(cfg, params, obs, jnp.float64)
+        pre = jax.jit(lambda o: ctl.prepare(cfg, params, st, o, sc.s_star, sc.Z_star))(obs)
+        return float(pre.clearance.d_min)
+
+    base = d_min(replace(hw, **{"controller.guidance.noise_sigmas": 0.0}))
+    assert d_min(hw) == pytest.approx(base - 3.0 * hw.lidar.range_noise_std, abs=1e-9)
+    paper = replace(hw, **{"controller.guidance.mode": "vicg"})
+    assert d_min(paper) == pytest.approx(base, abs=1e-9)  # paper A as printed: r_f unchanged

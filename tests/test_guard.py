@@ -461,7 +461,9 @@ def test_search_azimuth_matches_the_camera_model():
         assert abs(guard.wrap(guard.target_azimuth(CFG, x, s, vis) - ref)) < 1e-9
 
 
-@pytest.mark.parametrize("use_function", [False, True], ids=["parameter-path", "serialized-function"])
+# the parameter path in the slow tier: every other test of this module drives it (the rig); the
+# serialized function (where the recompile was seen) stays in the fast suite
+@pytest.mark.parametrize("use_function", [pytest.param(False, marks=pytest.mark.slow), True], ids=["parameter-path", "serialized-function"])
 def test_guard_interventions_do_not_recompile(rig, use_function):
     """Replacing state leaves (has_prev, u_last, plan_ok) on a guard intervention must not change
     the jitted call's signature: one compile, else the first intervention stalls the loop for

@@ -93,6 +93,9 @@ def test_gradient_through_qp_matches_finite_differences():
         np.testing.assert_allclose(an, fd, rtol=1e-4, atol=1e-7)
 
 
+# slow: a third float64 rollout compilation of this module; vmapped CoVG rollouts inside the limits
+# run in the fast suite in tests/test_goal_guidance.py (24 starts) and tests/test_sweep.py
+@pytest.mark.slow
 def test_vmapped_jitted_rollout_inputs_finite_and_bounded():
     scenes = sample_scenes(jax.random.PRNGKey(3), CFG, 16, DT)
     params = ctl.init_params(CFG, DT)
@@ -107,7 +110,9 @@ def test_vmapped_jitted_rollout_inputs_finite_and_bounded():
     assert np.all(np.asarray(traj.info.qp_status) <= qp.MAX_ITER)
 
 
-@pytest.mark.parametrize("variant", ["desired", pytest.param("mean", marks=pytest.mark.slow)])
+# slow: the ViSP interaction-matrix options (the default "current" runs in every closed-loop test)
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["desired", "mean"])
 def test_interaction_variants_run(variant):
     cfg = replace(CFG, **{"camera.interaction": variant})
     scene = jax.tree_util.tree_map(lambda a: a[0], sample_scenes(jax.random.PRNGKey(5), cfg, 2, DT))

@@ -39,12 +39,14 @@ def test_chunking_and_seed_determinism(method):
 
 def test_events_freeze_a_finished_episode():
     # a scene whose start is in collision: the episode ends at the first step and stays frozen
-    base = sweep.make_scenes(CFG, 1, 0, fixed=True)
+    # (the event logic is the harness's: IBVS, a cheap compile)
+    cfg = controllers.configure(CFG, "ibvs")
+    base = sweep.make_scenes(cfg, 1, 0, fixed=True)
     sc = jax.tree_util.tree_map(lambda a: a[0], base)
     wall = sc.polygons[0]
     inside = jnp.mean(wall, axis=0)
     sc = sc.replace(start_state=sc.start_state.at[:2].set(inside))
-    traj, m = sim.rollout(CFG, ctl.init_params(CFG), sc, jax.random.PRNGKey(0))
+    traj, m = sim.rollout(cfg, ctl.init_params(cfg), sc, jax.random.PRNGKey(0))
     assert bool(m.collision) and int(m.steps) == 1
     X = np.asarray(traj.states)
     np.testing.assert_array_equal(X[2:], np.repeat(X[1:2], len(X) - 2, axis=0))

@@ -74,8 +74,8 @@ def test_assembled_tracking_residual_includes_the_drift():
     zeros = jnp.zeros((H, 4), DT)
     common = dict(cfg=CFG, K=K, geom=GEOM, limits=LIM, state=state, s=s, Z=Z, visible=jnp.ones(4, bool), s_star=s,
                   theta_ref=state[2], u_last=jnp.zeros(4, DT), U_bar=zeros, P_track=jnp.eye(8, dtype=DT))
-    still = mpc.assemble(**common)
-    moving = mpc.assemble(**common, target_velocity=v_t)
+    build = jax.jit(lambda v: mpc.assemble(**common, target_velocity=v))  # one program (v = 0: static)
+    still, moving = build(jnp.zeros(3, DT)), build(v_t)
     assert float(jnp.linalg.norm(moving.f - still.f)) > 1e-3  # a new linear term: the drift
     # the unconstrained minimiser moves the camera along with the target (gimbal rates follow the drift)
     z_still = jnp.linalg.solve(still.H, -still.f)
