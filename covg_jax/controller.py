@@ -195,6 +195,17 @@ class Prepared:
     goal_v: Array
 
 
+def planning_radii(cfg: Config) -> tuple[float, float]:
+    """(r_plan, corridor half-width) the controller plans with. D7 (docs/controller.md): the default
+    controller keeps a margin of ``guidance.noise_sigmas`` lidar range-noise sigmas on r_f and a
+    corridor at least r_plan wide; paper A as printed (VICG mode) uses r_f and the configured width."""
+    r_f, half = cfg.robot.safety_radius, cfg.lidar.corridor_half_width
+    if cfg.controller.guidance.mode != "goal":
+        return r_f, half
+    r_plan = r_f + cfg.controller.guidance.noise_sigmas * cfg.lidar.range_noise_std
+    return r_plan, max(half, r_plan)
+
+
 def prepare(
     cfg: Config,
     params: ControllerParams,
@@ -233,9 +244,7 @@ def prepare(
 
     # 3. margins and risk factor
     A0 = kin.feature_jacobian(K, x, geom, s, Z)
-    # D7: the default controller keeps a range-noise margin on r_f (0 for a noise-free lidar)
-    r_plan = cfg.robot.safety_radius + (c.guidance.noise_sigmas * cfg.lidar.range_noise_std if c.guidance.mode == "goal" else 0.0)
-    half_width = max(cfg.lidar.corridor_half_width, r_plan) if c.guidance.mode == "goal" else cfg.lidar.corridor_half_width
+    r_plan, half_width = planning_radii(cfg)
     clr = lidar.clearances(scan, r_plan, half_width, cfg.lidar.max_range)
     m = adp.margins(s, K.width, K.height, cfg.camera.border_px, A0[:, 2:], cstate.u_last, limits.u_min, limits.u_max, clr.d_min, c.adp.obstacle_scale)
     kappa = adp.risk_factor(params.rbf, m)

@@ -196,16 +196,18 @@ def test_admissible_goal_leaves_a_wall_band_on_its_own_side():
 def test_noise_margin_grows_r_f_by_the_lidar_noise_only_in_the_default_controller():
     """D7: r_f + noise_sigmas * lidar.range_noise_std for the guidance and the corridor rows."""
     hw = resolve_config("hardware")
+    r_f, sig = hw.robot.safety_radius, hw.lidar.range_noise_std
+    assert ctl.planning_radii(hw) == pytest.approx((r_f + 3 * sig, max(hw.lidar.corridor_half_width, r_f + 3 * sig)))
+    assert ctl.planning_radii(replace(hw, **{"controller.guidance.mode": "vicg"})) == (r_f, hw.lidar.corridor_half_width)
+    assert ctl.planning_radii(CFG)[0] == CFG.robot.safety_radius  # noise-free paper_sim lidar: no margin
+    # and the step's clearances are taken with it
     sc = scene_from_config(hw, jnp.float64)
     obs, _ = sim.sense(hw, sc, sc.start_state, jnp.zeros((), jnp.float64), jax.random.PRNGKey(0))
+    params = ctl.init_params(hw, jnp.float64)
+    st = ctl.init_state(hw, params, obs, jnp.float64)
+    pre = jax.jit(lambda o: ctl.prepare(hw, params, st, o, sc.s_star, sc.Z_star))(obs)
+    from covg_jax import lidar
 
-    def d_min(cfg):
-        params = ctl.init_params(cfg, jnp.float64)
-        st = ctl.init_state(cfg, params, obs, jnp.float64)
-        pre = jax.jit(lambda o: ctl.prepare(cfg, params, st, o, sc.s_star, sc.Z_star))(obs)
-        return float(pre.clearance.d_min)
-
-    base = d_min(replace(hw, **{"controller.guidance.noise_sigmas": 0.0}))
-    assert d_min(hw) == pytest.approx(base - 3.0 * hw.lidar.range_noise_std, abs=1e-9)
-    paper = replace(hw, **{"controller.guidance.mode": "vicg"})
-    assert d_min(paper) == pytest.approx(base, abs=1e-9)  # paper A as printed: r_f unchanged
+    ref = lidar.clearances(lidar.sanitize_scan(obs.lidar, hw.lidar.max_range), *ctl.planning_radii(hw), hw.lidar.max_range)
+    assert float(pre.clearance.d_min) == pytest.approx(float(ref.d_min), abs=1e-9)
+    assert float(pre.clearance.m_c) == pytest.approx(float(ref.m_c), abs=1e-9)
