@@ -99,7 +99,6 @@ def predict(
     cP0 = back_project(K, s, Z)
     wMc0 = kin.camera_pose(state, geom)
     wP = wMc0[:3, :3] @ cP0 + wMc0[:3, 3:4]
-    v_t = jnp.zeros(3, s.dtype) if target_velocity is None else jnp.asarray(target_velocity, s.dtype)
 
     def roll(x, u):
         return kin.integrate(x, u, dt, limits), x
@@ -110,10 +109,14 @@ def predict(
 
     def at(x, t):
         def pixels(tt):
-            cP = kin.points_in_camera(x, geom, wP + tt * v_t[:, None])
+            P = wP if target_velocity is None else wP + tt * jnp.asarray(target_velocity, s.dtype)[:, None]
+            cP = kin.points_in_camera(x, geom, P)
             return camera.project(K, cP, cfg.camera.min_depth).s, cP[2]
 
-        (si, zi), (ds, _) = jax.jvp(pixels, (t,), (jnp.ones_like(t),))
+        if target_velocity is None:  # static target (paper A): no drift to differentiate
+            (si, zi), ds = pixels(t), jnp.zeros(8, s.dtype)
+        else:
+            (si, zi), (ds, _) = jax.jvp(pixels, (t,), (jnp.ones_like(t),))
         Zi = jnp.maximum(zi, cfg.camera.min_depth)
         return si, Zi, kin.feature_jacobian(K, x, geom, si, Zi), ds
 

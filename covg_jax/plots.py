@@ -78,8 +78,6 @@ def draw_image(ax, cfg: Config, s: np.ndarray, s_star: np.ndarray, visible=None)
 
 def show_scene(cfg: Config, scene: Scene, out: str | Path, title: str = "") -> Path:
     """Top-down map (obstacles, robot, lidar, target, goal) beside the camera image at the start."""
-    import jax.numpy as jnp
-
     state = np.asarray(scene.start_state, float)
     scan = _scan(scene, jnp.asarray(state[:3], scene.start_state.dtype), cfg.lidar)
     K = camera.Intrinsics.from_config(cfg.camera, scene.start_state.dtype)

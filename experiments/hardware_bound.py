@@ -91,7 +91,8 @@ def main() -> None:
     e = np.array([float(r[0]) for r in rows])
     free = np.array([bool(r[1]) for r in rows])
     dist = np.array([float(r[2]) for r in rows])
-    for t, ei, fi, di in zip(ts[:: max(1, len(ts) // 20)], e[:: max(1, len(ts) // 20)], free[:: max(1, len(ts) // 20)], dist[:: max(1, len(ts) // 20)]):
+    stride = max(1, len(ts) // 20)
+    for t, ei, fi, di in zip(ts[::stride], e[::stride], free[::stride], dist[::stride]):
         print(f"t={t:5.2f} s  min error {ei:6.3f} px  goal free {fi}  nearest admissible base position {di:.3f} m from the goal")
     rmse = float(np.sqrt(np.mean(e ** 2)))
     sigma = cfg.sim.pixel_noise_std
