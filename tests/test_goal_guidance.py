@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from covg_jax import camera, controller as ctl, goal, guidance, kinematics as kin, sim, sweep
+from covg_jax import camera, controller as ctl, goal, guidance, kinematics as kin, lidar, sim, sweep
 from covg_jax.config import replace, resolve_config
 from covg_jax.scene import box_vertices, pad_polygon, point_gimbal, scene_from_config
 
@@ -206,8 +206,6 @@ def test_noise_margin_grows_r_f_by_the_lidar_noise_only_in_the_default_controlle
     params = ctl.init_params(hw, jnp.float64)
     st = ctl.init_state(hw, params, obs, jnp.float64)
     pre = jax.jit(lambda o: ctl.prepare(hw, params, st, o, sc.s_star, sc.Z_star))(obs)
-    from covg_jax import lidar
-
     ref = lidar.clearances(lidar.sanitize_scan(obs.lidar, hw.lidar.max_range), *ctl.planning_radii(hw), hw.lidar.max_range)
     assert float(pre.clearance.d_min) == pytest.approx(float(ref.d_min), abs=1e-9)
     assert float(pre.clearance.m_c) == pytest.approx(float(ref.m_c), abs=1e-9)
