@@ -86,7 +86,7 @@ controller:
   q_theta: 1.0                                  # paper: Q_theta = 1.0
   r: [0.1, 0.15, 0.05, 0.05]                    # paper: R = diag(0.1, 0.15, 0.05, 0.05)
   s: [0.05, 0.05, 0.05, 0.05]                   # paper: S = 0.05 I
-  gain_k: 5.0               # ours: K = 5/s; with 1/s the moving marker lags by ~15 px (ramp error of a P law)
+  gain_k: 15.0              # ours: K dt = 0.3 at 50 Hz (D8); 1/s lags the moving marker by ~15 px, 5/s by ~3 px
   alpha: 2.0
   mu: 0.0
   lambda_g: 0.001

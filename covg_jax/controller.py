@@ -106,6 +106,7 @@ class StepInfo:
     plan: Array
     v_ref: Array  # speed reference of the guidance (0 for VICG and the baselines)
     goal_xy: Array  # (2,) the base goal the controller steers to (NaN where it has none)
+    goal_v: Array  # (2,) the goal's estimated world velocity (m/s; 0 for VICG and the baselines)
 
 
 def init_params(cfg: Config, dtype=jnp.float32) -> ControllerParams:
@@ -282,9 +283,12 @@ def prepare(
                              gc.goal_iterations, gc.goal_init_iterations, gc.goal_accept_px)
         have_goal = gest.ok | cstate.goal_have
         g_xy = goal.base_goal(gest.q, x[2], geom)
-        # the virtual goal's velocity (its xy does not move with the base heading), low-passed
+        # D8: the goal moves with the target: its velocity is the target centroid's, low-passed (the
+        # goal's own xy carries the target's yaw noise times the viewing distance: 0.21 -> 0.09 m/s
+        # rms velocity error on the hardware passage)
         a = min(dt / gc.goal_velocity_tau, 1.0)
-        v_meas = (gest.q[:2] - cstate.goal_q[:2]) / dt
+        cP_goal = goal.target_in_desired_camera(K, s_star, Zs_goal)
+        v_meas = (goal.target_centroid_xy(gest.q, geom, cP_goal) - goal.target_centroid_xy(cstate.goal_q, geom, cP_goal)) / dt
         fresh = gest.ok & cstate.goal_have & jnp.all(jnp.isfinite(v_meas))
         goal_v = jnp.where(fresh, (1.0 - a) * cstate.goal_v + a * v_meas, cstate.goal_v)
         gd = guidance.guide(gc, x[:3], g_xy, scan.points, scan.hit, theta_t, cstate.guide_choice, cstate.has_prev,
@@ -411,5 +415,6 @@ def step(
         plan=plan,
         v_ref=pre.guide.v_ref if c.guidance.mode == "goal" else jnp.zeros((), dtype),
         goal_xy=pre.goal_xy,
+        goal_v=pre.goal_v,
     )
     return u, new_state, info

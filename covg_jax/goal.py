@@ -54,6 +54,13 @@ def world_target(q: Array, geom: kin.Geometry, cP_star: Array) -> Array:
     return wMc[:3, :3] @ cP_star + wMc[:3, 3:4]
 
 
+def target_centroid_xy(q: Array, geom: kin.Geometry, cP_star: Array) -> Array:
+    """The xy (2,) of the centroid of W_i(q). Rotating q about the vertical through it leaves it
+    fixed, so its noise is the image centroid's and the scale's, not the target yaw's times the
+    viewing distance that moves [gx, gy] (what the goal velocity is estimated from, D8)."""
+    return jnp.mean(world_target(q, geom, cP_star)[:2], axis=1)
+
+
 def predicted_pixels(q: Array, x: Array, K: camera.Intrinsics, geom: kin.Geometry, cP_star: Array, min_depth: float) -> Array:
     """Pixels (8,) of W_i(q) seen from the current state x."""
     cP = kin.points_in_camera(x, geom, world_target(q, geom, cP_star))

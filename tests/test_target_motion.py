@@ -85,3 +85,37 @@ def test_assembled_tracking_residual_includes_the_drift():
     d0 = moving.prediction.drift[0]
     rate = moving.prediction.A[0] @ z_moving[:4]  # the camera's own feature rate at the first step
     assert float(jnp.linalg.norm(rate + d0)) < 0.5 * float(jnp.linalg.norm(d0))
+
+
+def test_target_centroid_is_fixed_under_rotation_about_it():
+    """D8: turning the viewing pose q about the vertical through the target centroid moves the goal
+    [gx, gy] by ~ the viewing distance times the angle, the centroid the velocity comes from not at all."""
+    from covg_jax import goal
+
+    s_star = jnp.asarray([282.0, 142.0, 358.0, 142.0, 358.0, 218.0, 282.0, 218.0], DT)
+    cP = goal.target_in_desired_camera(K, s_star, jnp.full((4,), 1.8, DT))
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        q = jnp.asarray([rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-3, 3), rng.uniform(-0.3, 0.3)], DT)
+        c = goal.target_centroid_xy(q, GEOM, cP)
+        d = rng.uniform(-0.2, 0.2)
+        q2 = q.at[:2].set(c + kin.rot_z(jnp.asarray(d, DT))[:2, :2] @ (q[:2] - c)).at[2].add(d)
+        np.testing.assert_allclose(goal.target_centroid_xy(q2, GEOM, cP), c, atol=1e-12)
+        assert float(jnp.linalg.norm(q2[:2] - q[:2])) > 1.5 * abs(d)  # the goal itself swings on the lever
+
+
+def test_goal_velocity_estimate_follows_a_translating_target():
+    """The controller's goal velocity (StepInfo.goal_v) converges to a noise-free marker's velocity."""
+    import dataclasses
+
+    from covg_jax import controller as ctl, sim, sweep
+    from covg_jax.config import replace
+
+    cfg = replace(CFG, **{"sim.pixel_noise_std": 0.0, "lidar.range_noise_std": 0.0, "sim.steps": 150})
+    sc = jax.tree_util.tree_map(lambda a: a[0], sweep.make_scenes(cfg, 1, 0, fixed=True, dtype=jnp.float32))
+    v = jnp.asarray([0.2, -0.1, 0.0], jnp.float32)  # constant marker velocity, no waypoints
+    sc = sc.replace(target_velocity=v, waypoint_mask=jnp.zeros_like(sc.waypoint_mask))
+    traj, _ = sim.rollout(cfg, ctl.init_params(cfg, jnp.float32), sc, jax.random.PRNGKey(0))
+    est = np.asarray(traj.info.goal_v)[-50:]  # the last second, after 5 filter time constants
+    np.testing.assert_allclose(est.mean(0), np.asarray(v[:2]), atol=0.02)
+    assert dataclasses.is_dataclass(traj.info)
