@@ -40,10 +40,18 @@ from flax import struct
 from jax import Array
 
 from .config import GuidanceConfig
+from .lidar import _safe_norm, _safe_sqrt
 
 
 def wrap(a: Array) -> Array:
     return jnp.pi - jnp.mod(jnp.pi - a, 2 * jnp.pi)
+
+
+def bearing_of(v: Array, default: Array) -> Array:
+    """atan2(v_y, v_x), ``default`` for v = 0 (with a finite gradient there, unlike atan2's)."""
+    ok = jnp.sum(v * v) > 0
+    vv = jnp.where(ok, v, jnp.ones_like(v))
+    return jnp.where(ok, jnp.arctan2(vv[1], vv[0]), default)
 
 
 @struct.dataclass
@@ -64,7 +72,7 @@ def free_distances(points_w: Array, hit: Array, p: Array, dirs: Array, rho: floa
     t = rel @ dirs.T  # (B, K) along
     l = rel[:, 0:1] * dirs[None, :, 1] - rel[:, 1:2] * dirs[None, :, 0]  # (B, K) lateral (sign irrelevant)
     inside = hit[:, None] & (jnp.abs(l) < rho) & (t >= 0)  # a point behind the centre is moved away from
-    d = t - jnp.sqrt(jnp.maximum(rho * rho - l * l, 0.0))
+    d = t - _safe_sqrt(rho * rho - l * l)  # finite gradient where the point is beside the disc
     d = jnp.where(inside, d, cap)
     return jnp.clip(jnp.min(d, axis=0), 0.0, cap)
 
@@ -127,12 +135,12 @@ def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Arra
     seen = jnp.abs(rel) <= lidar_half_fov
     d = jnp.where(seen, d, jnp.minimum(d, cfg.unseen_free))
     to_g = g - p
-    dg = jnp.linalg.norm(to_g)
+    dg = _safe_norm(to_g)
     travel = jnp.minimum(d, dg)
     O = p[None] + travel[:, None] * dirs
     blocked = segment_blocked(pts, hit, O, g, rho)
-    anchor = jnp.where(have_prev, prev_choice, jnp.arctan2(to_g[1], to_g[0]))
-    J = (travel + jnp.linalg.norm(g[None] - O, axis=-1)
+    anchor = jnp.where(have_prev, prev_choice, bearing_of(to_g, th))
+    J = (travel + _safe_norm(g[None] - O)
          + cfg.w_block * blocked
          + cfg.w_turn * jnp.abs(wrap(beta - anchor))
          + cfg.w_fov * jnp.maximum(jnp.abs(wrap(theta_target - beta)) - pan_max, 0.0)
@@ -142,7 +150,7 @@ def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Arra
     choice = beta[k]
     free = d[k]
     # the direct way: the goal bearing's own free distance
-    bearing = jnp.arctan2(to_g[1], to_g[0])
+    bearing = bearing_of(to_g, th)
     u_g = jnp.stack([jnp.cos(bearing), jnp.sin(bearing)])
     d_direct = free_distances(pts, hit, p, u_g[None], safety_radius, cfg.lookahead)[0]
     direct_free = (d_direct >= jnp.minimum(dg, cfg.lookahead) - 1e-3) & (jnp.abs(wrap(bearing - th)) <= lidar_half_fov)

@@ -2,8 +2,11 @@
 share of it (paper A: the loop budget is 20 ms at 50 Hz; our goal is a median <= 1 ms).
 
     python experiments/bench_step.py [--config paper_sim] [--repeats 300] [--backend ipm]
+                                     [--methods covg_mpc,covg_mpc_paper]
 
-Prints a table, then as its last line one JSON object with the figures.
+Every method runs in the same process (the default controller and paper A's method as printed,
+so the two can be compared as a ratio on a noisy machine). Prints a table, then as its last line
+one JSON object with the figures (keys of methods after the first carry its name).
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from covg_jax import controller as ctl, qp, sim  # noqa: E402
+from covg_jax import controller as ctl, controllers, qp, sim  # noqa: E402
 from covg_jax.config import replace, resolve_config  # noqa: E402
 from covg_jax.scene import scene_from_config  # noqa: E402
 
@@ -57,25 +60,33 @@ def main():
     ap.add_argument("--config", default="paper_sim")
     ap.add_argument("--repeats", type=int, default=300)
     ap.add_argument("--backend", default=None, help="override controller.qp.backend")
+    ap.add_argument("--methods", default="covg_mpc,covg_mpc_paper", help="comma-separated controller names")
     args = ap.parse_args()
-    cfg = resolve_config(args.config)
+    base = resolve_config(args.config)
     if args.backend:
-        cfg = replace(cfg, **{"controller.qp.backend": args.backend})
+        base = replace(base, **{"controller.qp.backend": args.backend})
+    methods = [m for m in args.methods.split(",") if m]
     out = {}
-    print(f"config {args.config}, horizon {cfg.controller.horizon}, backend {cfg.controller.qp.backend}, "
+    print(f"config {args.config}, horizon {base.controller.horizon}, backend {base.controller.qp.backend}, "
           f"devices {jax.devices()}")
-    print(f"{'dtype':8s} {'step median':>12s} {'step p99':>10s} {'assembly':>10s} {'QP solve':>10s} {'QP share':>9s}  (n, m)")
-    for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
-        r = bench(cfg, dt, args.repeats)
-        share = r["qp_ms"] / r["step_ms"]
-        print(f"{name:8s} {r['step_ms']:10.3f}ms {r['step_p99_ms']:8.3f}ms {r['assemble_ms']:8.3f}ms {r['qp_ms']:8.3f}ms {100 * share:8.1f}%  ({r['n']}, {r['m']})")
-        out.update({
-            f"median_step_ms_{name}": round(r["step_ms"], 4),
-            f"p99_step_ms_{name}": round(r["step_p99_ms"], 4),
-            f"median_qp_ms_{name}": round(r["qp_ms"], 4),
-            f"median_assembly_ms_{name}": round(r["assemble_ms"], 4),
-            f"qp_share_{name}": round(share, 3),
-        })
+    print(f"{'method':15s} {'dtype':8s} {'step median':>12s} {'step p99':>10s} {'assembly':>10s} {'QP solve':>10s} {'QP share':>9s}  (n, m)")
+    for i, method in enumerate(methods):
+        cfg = controllers.configure(base, method)
+        suffix = "" if i == 0 else f"_{method}"
+        for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
+            r = bench(cfg, dt, args.repeats)
+            share = r["qp_ms"] / r["step_ms"]
+            print(f"{method:15s} {name:8s} {r['step_ms']:10.3f}ms {r['step_p99_ms']:8.3f}ms {r['assemble_ms']:8.3f}ms {r['qp_ms']:8.3f}ms {100 * share:8.1f}%  ({r['n']}, {r['m']})")
+            out.update({
+                f"median_step_ms_{name}{suffix}": round(r["step_ms"], 4),
+                f"p99_step_ms_{name}{suffix}": round(r["step_p99_ms"], 4),
+                f"median_qp_ms_{name}{suffix}": round(r["qp_ms"], 4),
+                f"median_assembly_ms_{name}{suffix}": round(r["assemble_ms"], 4),
+                f"qp_share_{name}{suffix}": round(share, 3),
+            })
+        if i > 0:
+            for name in ("float64", "float32"):
+                out[f"ratio_step_{methods[0]}_vs{suffix}_{name}"] = round(out[f"median_step_ms_{name}"] / out[f"median_step_ms_{name}{suffix}"], 3)
     out["ratio_step_vs_20ms_budget_float64"] = round(20.0 / out["median_step_ms_float64"], 2)
     print(json.dumps(out))
 

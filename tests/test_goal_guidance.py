@@ -209,3 +209,29 @@ def test_noise_margin_grows_r_f_by_the_lidar_noise_only_in_the_default_controlle
     ref = lidar.clearances(lidar.sanitize_scan(obs.lidar, hw.lidar.max_range), *ctl.planning_radii(hw), hw.lidar.max_range)
     assert float(pre.clearance.d_min) == pytest.approx(float(ref.d_min), abs=1e-9)
     assert float(pre.clearance.m_c) == pytest.approx(float(ref.m_c), abs=1e-9)
+
+
+def test_guidance_gradients_are_finite_beside_and_at_the_goal():
+    """A scan point beside the disc (|l| >= rho: the sqrt's argument clipped at 0) and a base on
+    its goal gave NaN gradients through guide(), which stopped every stage-2 training update of the
+    default controller (the RBF map never moved). Forward values are unchanged."""
+    pts = jnp.asarray([[1.0, 0.8], [2.0, -0.2], [0.5, 3.0]])
+    hit = jnp.asarray([True, True, True])
+    dirs = jnp.asarray([[1.0, 0.0], [0.0, 1.0], [0.6, 0.8]])
+
+    def total(p):
+        return jnp.sum(guidance.free_distances(pts, hit, p, dirs, 0.4, 3.0))
+
+    g = jax.grad(total)(jnp.zeros(2))
+    assert bool(jnp.all(jnp.isfinite(g)))
+    cfg = CFG.controller.guidance
+
+    def out(pose, g_xy):
+        o = guidance.guide(cfg, pose, g_xy, pts, hit, jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(True), 0.4,
+                           jnp.pi / 2, 0.8, 2.6, goal_velocity=jnp.zeros(2))
+        return o.v_ref + o.theta_ref + o.goal_distance
+
+    pose = jnp.asarray([0.2, -0.1, 0.3])
+    for g_xy in (jnp.asarray([1.5, 0.5]), pose[:2]):  # away from the goal and exactly on it
+        grads = jax.grad(out, argnums=(0, 1))(pose, g_xy)
+        assert all(bool(jnp.all(jnp.isfinite(a))) for a in grads)
