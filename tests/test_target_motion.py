@@ -4,6 +4,7 @@ prediction carries the back-projected points along, and the drift term is ds/dt 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from covg_jax import camera, kinematics as kin, mpc
 from covg_jax.config import resolve_config
@@ -104,6 +105,7 @@ def test_target_centroid_is_fixed_under_rotation_about_it():
         assert float(jnp.linalg.norm(q2[:2] - q[:2])) > 1.5 * abs(d)  # the goal itself swings on the lever
 
 
+@pytest.mark.slow  # a 150-step hardware rollout (~25 s of compilation); the fast sibling is the centroid test above
 def test_goal_velocity_estimate_follows_a_translating_target():
     """The controller's goal velocity (StepInfo.goal_v) converges to a noise-free marker's velocity."""
     import dataclasses
