@@ -124,14 +124,15 @@ def test_committed_bundle_loads_for_paper_sim():
     cfg = resolve_config("paper_sim")
     if not any(export.CHECKPOINTS_DIR.glob("*/manifest.json")):
         pytest.skip("no committed bundle")
-    # the committed bundle was trained under paper A's VICG: it applies to covg_mpc_paper, not to
-    # the default covg_mpc (docs/controller.md)
+    # the committed bundle is trained for the default covg_mpc (docs/training.md); paper A's method as
+    # printed (a different guidance, so a different config) gets the untrained defaults
     from covg_jax import controllers
 
-    p = export.default_params(controllers.configure(cfg, "covg_mpc_paper"), jnp.float32)
+    p = export.default_params(controllers.configure(cfg, "covg_mpc"), jnp.float32)
     assert p is not None
     assert p.rbf.centres.shape == (cfg.controller.adp.num_centres, 4)
-    assert export.default_params(controllers.configure(cfg, "covg_mpc"), jnp.float32) is None
+    assert all(np.isfinite(np.asarray(a)).all() for a in jax.tree_util.tree_leaves(p))
+    assert export.default_params(controllers.configure(cfg, "covg_mpc_paper"), jnp.float32) is None
 
 
 def test_lidar_points_and_ranges_give_the_simulated_scan():
