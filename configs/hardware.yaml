@@ -118,7 +118,7 @@ controller:
     obstacle_scale: 1.0
     enabled: true
   qp:
-    backend: ipm
+    backend: active_set
     max_iter: 30
     tol: 1.0e-11
     fov_slack_weight: 10.0
@@ -145,3 +145,4 @@ sim:
   chunk_size: 256
   batching: map             # lax.map(batch_size=map_batch) inside a chunk: ~2x vmap for the QP here (bench_qp)
   map_batch: 8
+  segment_s: 2.0            # a chunk runs in 2 s segments: progress within the chunk, stop once all its episodes ended

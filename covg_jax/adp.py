@@ -252,7 +252,15 @@ def p_safe(critic: CriticParams) -> jax.Array:
 def p_track(critic: CriticParams, kappa) -> jax.Array:
     """Context-aware terminal matrix ``P_track = (1 - kappa) P_risk + kappa P_safe`` (eq. 46)."""
     kappa = jnp.asarray(kappa)
-    return (1.0 - kappa) * p_risk(critic) + kappa * p_safe(critic)
+    P_r, P_s = p_pair(critic)
+    return (1.0 - kappa) * P_r + kappa * P_s
+
+
+def p_pair(critic: CriticParams) -> tuple[jax.Array, jax.Array]:
+    """``(P_risk, P_safe)`` from one batched eigendecomposition (one LAPACK call, not two; the
+    same values as :func:`p_risk`, :func:`p_safe`)."""
+    P = expm_sym(jnp.stack([critic.L_risk, critic.L_safe]))
+    return P[0], P[1]
 
 
 def value(critic: CriticParams, e, kappa) -> jax.Array:
@@ -391,8 +399,8 @@ def td_update(critic: CriticParams, e, kappa, cost, e_next, kappa_next, settings
     factor = jnp.where(ok, factor, 0.0)
     S_r = jnp.where(ok, S_r, 0.0) * factor
     S_s = jnp.where(ok, S_s, 0.0) * factor
-    L_r = clamp_log_eigs(sym(critic.L_risk + S_r), s.log_eig_min, s.log_eig_max)
-    L_s = clamp_log_eigs(sym(critic.L_safe + S_s), s.log_eig_min, s.log_eig_max)
+    L_rs = clamp_log_eigs(sym(jnp.stack([critic.L_risk + S_r, critic.L_safe + S_s])), s.log_eig_min, s.log_eig_max)
+    L_r, L_s = L_rs[0], L_rs[1]  # one batched eigendecomposition for both
     new = CriticParams(L_risk=L_r, L_safe=L_s)
     info = TDInfo(
         delta=delta_raw,

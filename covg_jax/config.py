@@ -327,7 +327,7 @@ class ADPConfig:
 
 @dataclass(frozen=True)
 class QPConfig:
-    backend: str = _f("ipm", choices=("ipm", "qpax", "jaxopt_osqp", "active_set", "daqp", "osqp"))  # qp.py; daqp/osqp: C solvers via host callbacks (test extras)
+    backend: str = _f("active_set", choices=("ipm", "qpax", "jaxopt_osqp", "active_set", "daqp", "osqp"))  # qp.py; daqp/osqp: C solvers via host callbacks (test extras)
     max_iter: int = _f(30, ge=1)
     tol: float = _f(1e-11, gt=0.0)  # float64; float32 uses max(tol, 1e3 eps) (controller.qp_settings)
     fov_slack_weight: float = _f(10.0, gt=0.0)  # quadratic weight of the soft-row slacks (mpc.py)
@@ -514,6 +514,11 @@ class SimConfig:
     chunk_size: int = _f(256, ge=1)  # scenes per jitted batch in sweeps (bounds memory)
     batching: str = _f("map", choices=("vmap", "map"))  # vmap, or lax.map(batch_size=map_batch) inside a chunk
     map_batch: int = _f(8, ge=1)
+    segment_s: float = _f(2.0, ge=0.0)  # s: a chunk's episode scan runs in segments this long (progress, early stop); 0: one
+
+    def _check(self, path: str) -> None:
+        if not math.isfinite(self.segment_s):
+            raise ConfigError(f"{path}.segment_s", self.segment_s, "must be finite (0: the episode in one segment)")
 
 
 @dataclass(frozen=True)

@@ -356,10 +356,15 @@ def step(
 
     # 7. act, or fall back
     w = allocation.feature_metric(K, s, visible, jnp.asarray(c.q_track, dtype), cfg.camera.border_px, c.border_band_px, c.border_gain, c.unreliable_weight)
-    ppc = allocation.posture_priority(pre.A0, w, -c.gain_k * (s - s_star), c.lambda_g, c.lambda_b)
-    stop_and_track = jnp.concatenate([jnp.zeros(2, dtype), jnp.where(any_visible, ppc.u_g, 0.0)])
-    fallback_u = jnp.where(cstate.plan_ok, U_bar[0], stop_and_track)
     fallback = qp_failed | obs_bad
+
+    def stop_and_track():
+        ppc = allocation.posture_priority(pre.A0, w, -c.gain_k * (s - s_star), c.lambda_g, c.lambda_b)
+        return jnp.concatenate([jnp.zeros(2, dtype), jnp.where(any_visible, ppc.u_g, 0.0)])
+
+    # the gimbal-only allocation is needed only on a fallback without a previous plan (a branch:
+    # skipped in the single-step path, a select under vmap)
+    fallback_u = jax.lax.cond(fallback & ~cstate.plan_ok, stop_and_track, lambda: U_bar[0])
     u_cmd = jnp.where(fallback, fallback_u, plan[0])
     u_cmd = jnp.where(jnp.all(jnp.isfinite(u_cmd)), u_cmd, jnp.zeros(4, dtype))
     u = kin.saturate_input(u_cmd, cstate.u_last, limits, dt)

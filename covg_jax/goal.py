@@ -104,27 +104,60 @@ def initial_guess(x: Array, s: Array, visible: Array, K: camera.Intrinsics, geom
     return jnp.stack([t[0], t[1], yaw, phi])
 
 
+def solve_spd(A: Array, b: Array) -> Array:
+    """x = A^-1 b for a small SPD A (n x n, n static) by a Cholesky unrolled in elementwise ops: no
+    LAPACK call (each costs ~10 us on CPU, more than the arithmetic of a 4 x 4 system)."""
+    n = A.shape[0]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        acc = A[j, j] - sum(L[j][k] * L[j][k] for k in range(j))
+        L[j][j] = jnp.sqrt(acc)
+        for i in range(j + 1, n):
+            L[i][j] = (A[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return jnp.stack(x)
+
+
 def gauss_newton(q: Array, x: Array, s: Array, visible: Array, K: camera.Intrinsics, geom: kin.Geometry, cP_star: Array,
-                 min_depth: float, iterations: int, damping: float = 1e-6) -> Array:
-    """``iterations`` damped Gauss-Newton steps on the visible reprojection residuals (pixels)."""
+                 min_depth: float, iterations, damping: float = 1e-6, max_iterations: int | None = None) -> Array:
+    """``iterations`` damped Gauss-Newton steps on the visible reprojection residuals (pixels).
+    ``q`` may carry leading batch axes (several starts solved in one loop); ``iterations`` is then
+    an array of the same leading shape (each start frozen after its own count) and the loop runs
+    ``max_iterations`` (static) times."""
     wv = jnp.repeat(visible.astype(s.dtype), 2)
+    eye = jnp.eye(4, dtype=s.dtype)
 
     def res(qq):
         return (predicted_pixels(qq, x, K, geom, cP_star, min_depth) - s) * wv
 
-    def body(_, qq):
+    def gn_step(qq):
         r = res(qq)
         J = jax.jacfwd(res)(qq)
         JtJ = J.T @ J
         lam = damping * (jnp.trace(JtJ) / 4.0 + 1.0)
-        dq = -jnp.linalg.solve(JtJ + lam * jnp.eye(4, dtype=s.dtype), J.T @ r)
+        dq = -solve_spd(JtJ + lam * eye, J.T @ r)
         # trust region: at most 1 m and 0.3 rad per iteration
         scale = jnp.minimum(1.0, 1.0 / jnp.maximum(jnp.linalg.norm(dq[:2]), 1e-9))
         scale = jnp.minimum(scale, 0.3 / jnp.maximum(jnp.max(jnp.abs(dq[2:])), 1e-9))
         qn = qq + scale * dq
         return jnp.where(jnp.all(jnp.isfinite(qn)), qn, qq)
 
-    return jax.lax.fori_loop(0, iterations, body, q)
+    step = gn_step
+    for _ in range(q.ndim - 1):
+        step = jax.vmap(step)
+    if q.ndim == 1:
+        return jax.lax.fori_loop(0, iterations, lambda _, qq: gn_step(qq), q)
+    its = jnp.asarray(iterations)
+
+    def body(i, qq):
+        return jnp.where((i < its)[..., None], step(qq), qq)
+
+    return jax.lax.fori_loop(0, max_iterations, body, q)
 
 
 def residual_px(q, x, s, visible, K, geom, cP_star, min_depth) -> Array:
@@ -142,8 +175,11 @@ def estimate(q_prev: Array, have_prev: Array, x: Array, s: Array, visible: Array
     features (4 unknowns); ``ok`` is False otherwise or when the residual exceeds ``accept_px``."""
     cP_star = target_in_desired_camera(K, s_star, Z_star)
     q0 = initial_guess(x, s, visible, K, geom, cP_star, s_star)
-    q_cold = gauss_newton(q0, x, s, visible, K, geom, cP_star, min_depth, init_iterations)
-    q_warm = gauss_newton(jnp.where(have_prev, q_prev, q0), x, s, visible, K, geom, cP_star, min_depth, iterations)
+    # the cold and the warm start in one loop (each frozen after its own count: one loop of
+    # max(counts) iterations instead of two; the same iterates)
+    starts = jnp.stack([q0, jnp.where(have_prev, q_prev, q0)])
+    q_cold, q_warm = gauss_newton(starts, x, s, visible, K, geom, cP_star, min_depth, jnp.array([init_iterations, iterations]),
+                                  max_iterations=max(init_iterations, iterations))
     r_cold = residual_px(q_cold, x, s, visible, K, geom, cP_star, min_depth)
     r_warm = residual_px(q_warm, x, s, visible, K, geom, cP_star, min_depth)
     use_warm = have_prev & (r_warm <= r_cold + 1e-3)

@@ -81,12 +81,16 @@ def segment_blocked(points_w: Array, hit: Array, a: Array, b: Array, rho: float)
     """(K,) in [0, 1]: how deep the segment a_k -> b (a (K, 2), b (2,)) passes into the rho-disc of
     the nearest hit point: 0 clear, 1 through a point (graded, so that among blocked ways the least
     blocked one is preferred)."""
-    ab = b[None] - a  # (K, 2)
-    L2 = jnp.maximum(jnp.sum(ab * ab, -1), 1e-12)  # (K,)
-    ap = points_w[:, None, :] - a[None]  # (B, K, 2)
-    tt = jnp.clip(jnp.sum(ap * ab[None], -1) / L2[None], 0.0, 1.0)  # (B, K)
-    closest = a[None] + tt[..., None] * ab[None]
-    dist2 = jnp.sum((points_w[:, None, :] - closest) ** 2, -1)
+    # coordinates split into (B, K) arrays (a trailing axis of size 2 vectorises badly on CPU: 3x
+    # slower); the same arithmetic as with 2-vectors
+    abx, aby = b[0] - a[:, 0], b[1] - a[:, 1]  # (K,)
+    L2 = jnp.maximum(abx * abx + aby * aby, 1e-12)
+    px, py = points_w[:, 0:1], points_w[:, 1:2]  # (B, 1)
+    ax, ay = a[None, :, 0], a[None, :, 1]  # (1, K)
+    tt = jnp.clip(((px - ax) * abx[None] + (py - ay) * aby[None]) / L2[None], 0.0, 1.0)  # (B, K)
+    dx = px - (ax + tt * abx[None])
+    dy = py - (ay + tt * aby[None])
+    dist2 = dx * dx + dy * dy
     dmin = jnp.sqrt(jnp.min(jnp.where(hit[:, None], dist2, jnp.inf), axis=0) + 1e-12)
     return jnp.clip((rho - dmin) / rho, 0.0, 1.0)
 

@@ -165,18 +165,20 @@ def _clip_dd(w, lo, hi):
 
 @jax.custom_jvp
 def _clamp_core(L, lo, hi):
+    # lo, hi: shape L.shape[:-2] (one bound per matrix of a batch)
     w, V = jnp.linalg.eigh(L)
-    return _reconstruct(V, jnp.clip(w, lo, hi))
+    return _reconstruct(V, jnp.clip(w, lo[..., None], hi[..., None]))
 
 
 @_clamp_core.defjvp
 def _clamp_core_jvp(primals, tangents):
     (L, lo, hi), (dL, dlo, dhi) = primals, tangents
     w, V = jnp.linalg.eigh(L)
-    out = _reconstruct(V, jnp.clip(w, lo, hi))
-    dout = _dk_apply(V, _clip_dd(w, lo, hi), dL)
+    lo1, hi1 = lo[..., None], hi[..., None]
+    out = _reconstruct(V, jnp.clip(w, lo1, hi1))
+    dout = _dk_apply(V, _clip_dd(w, lo1[..., None], hi1[..., None]), dL)
     # clip(x, lo, hi) moves with lo where x < lo and with hi where x > hi.
-    dw = (w < lo).astype(w.dtype) * jnp.expand_dims(dlo, -1) + (w > hi).astype(
+    dw = (w < lo1).astype(w.dtype) * jnp.expand_dims(dlo, -1) + (w > hi1).astype(
         w.dtype
     ) * jnp.expand_dims(dhi, -1)
     dout = dout + _reconstruct(V, dw)

@@ -235,3 +235,44 @@ def test_guidance_gradients_are_finite_beside_and_at_the_goal():
     for g_xy in (jnp.asarray([1.5, 0.5]), pose[:2]):  # away from the goal and exactly on it
         grads = jax.grad(out, argnums=(0, 1))(pose, g_xy)
         assert all(bool(jnp.all(jnp.isfinite(a))) for a in grads)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000), st.floats(-3.0, 3.0))
+def test_solve_spd_matches_linalg_solve(seed, log_cond):
+    rng = np.random.default_rng(seed)
+    Q, _ = np.linalg.qr(rng.normal(size=(4, 4)))
+    A = Q @ np.diag(10.0 ** np.linspace(0.0, log_cond, 4)) @ Q.T * 10.0 ** rng.uniform(-3, 3)
+    b = rng.normal(size=4)
+    x = np.asarray(goal.solve_spd(jnp.asarray(A), jnp.asarray(b)))
+    np.testing.assert_allclose(A @ x, b, rtol=1e-10, atol=1e-10 * np.abs(A).max() * np.abs(x).max())
+
+
+def test_gauss_newton_batched_starts_equal_separate_loops(x64):
+    # goal.estimate runs the cold (12 iterations) and the warm start (3) in one loop
+    sc = _f64(sweep.make_scenes(CFG, 1, 9, fixed=False, dtype=jnp.float32))
+    sc = jax.tree_util.tree_map(lambda a: a[0], sc)
+    x = sc.start_state
+    proj = camera.project(K, kin.points_in_camera(x, GEOM, sc.target_points))
+    cP = goal.target_in_desired_camera(K, sc.s_star, sc.Z_star)
+    q0 = goal.initial_guess(x, proj.s, proj.visible, K, GEOM, cP, sc.s_star)
+    q1 = q0 + jnp.asarray([0.4, -0.3, 0.2, 0.05])
+    args = (x, proj.s, proj.visible, K, GEOM, cP, CFG.camera.min_depth)
+    both = goal.gauss_newton(jnp.stack([q0, q1]), *args, jnp.array([12, 3]), max_iterations=12)
+    np.testing.assert_allclose(np.asarray(both[0]), np.asarray(goal.gauss_newton(q0, *args, 12)), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(both[1]), np.asarray(goal.gauss_newton(q1, *args, 3)), rtol=1e-12, atol=1e-12)
+
+
+def test_segment_blocked_matches_a_per_segment_reference():
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(40, 2)) * 2.0
+    hit = rng.uniform(size=40) < 0.7
+    a = rng.normal(size=(9, 2))
+    b = np.array([3.0, 1.0])
+    rho = 0.6
+    got = np.asarray(guidance.segment_blocked(jnp.asarray(pts), jnp.asarray(hit), jnp.asarray(a), jnp.asarray(b), rho))
+    for k in range(len(a)):
+        ab = b - a[k]
+        t = np.clip((pts[hit] - a[k]) @ ab / (ab @ ab), 0.0, 1.0)
+        dmin = np.min(np.linalg.norm(pts[hit] - (a[k] + t[:, None] * ab), axis=1))
+        assert got[k] == pytest.approx(np.clip((rho - dmin) / rho, 0.0, 1.0), abs=1e-9)

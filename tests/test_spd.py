@@ -256,3 +256,15 @@ def test_float32():
     dl = jax.jvp(logm_spd, (P,), (jnp.asarray(H),))[1]
     refl = jvp(logm_spd, np.asarray(P, np.float64), H.astype(np.float64))
     np.testing.assert_allclose(np.asarray(dl), refl, rtol=1e-4, atol=1e-4)
+
+
+def test_clamp_batched_equals_one_matrix_at_a_time():
+    # the TD step clamps L_risk and L_safe in one batched call (one eigendecomposition)
+    Ls = np.stack([rand_sym(6, 3.0), rand_sym(6, 0.5), with_eigs([-5.0, -1.0, 0.0, 0.0, 2.0, 6.0])])
+    batched = np.asarray(clamp_log_eigs(Ls, -2.0, 3.0))
+    for k in range(len(Ls)):
+        np.testing.assert_allclose(batched[k], np.asarray(clamp_log_eigs(Ls[k], -2.0, 3.0)), atol=1e-13)
+    H = np.stack([rand_sym(6) for _ in Ls])
+    d = jvp(lambda X: clamp_log_eigs(X, -2.0, 3.0), Ls, H)
+    for k in range(len(Ls)):
+        np.testing.assert_allclose(d[k], jvp(lambda X: clamp_log_eigs(X, -2.0, 3.0), Ls[k], H[k]), atol=1e-12)
