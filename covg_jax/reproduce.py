@@ -305,7 +305,7 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=scenes, unit="scene", desc=f"random {name}")
+            bar = tqdm(total=scenes * cfg.sim.steps, unit="scene-step", unit_scale=True, desc=f"random {name}")
         t0 = time.perf_counter()
         try:
             m = sim.run_batch(cfg, ctl.init_params(cfg, dtype), sc, keys, mesh=sim.scene_mesh(),

@@ -276,7 +276,7 @@ def run_robustness(cfg: Config, out_dir: str | Path | None = "out/robustness", r
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=total * len(rc.methods), unit="ep", desc="robustness")
+        bar = tqdm(total=total * len(rc.methods) * base.sim.steps, unit="scene-step", unit_scale=True, desc="robustness")
     per_method, timing, params_source = {}, {}, {}
     try:
         for name in rc.methods:

@@ -4,7 +4,7 @@
     obs = sense(cfg, scene, state, t, key)
     state' = plant_step(cfg, state, u)
     traj, metrics = rollout(cfg, params, scene, key)          # one episode
-    metrics = run_batch(cfg, params, scenes, keys)            # many, chunked and sharded
+    metrics = run_batch(cfg, params, scenes, keys)            # many: chunked, sharded, in time segments
 
 Episode events (docs/simulation.md) are masks carried in the scan state; an episode that ended
 keeps a frozen state (the plant and the controller stop updating, inputs are zero):
@@ -40,6 +40,8 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import replace
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -234,9 +236,14 @@ def end_reason(ev: Events, near_goal: Array, corridor_margin: Array, blocked_dis
     return r.astype(jnp.int32)
 
 
-def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int, controller_step=None, faults=None):
-    """The scan of one episode; returns per-step outputs and the final carry. The controller is
-    ``cfg.controller.name`` (``controllers.py``; its config overrides are applied here).
+def _episode_fns(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int, controller_step=None,
+                 faults=None):
+    """``(init, body)`` of one episode of ``steps`` steps: ``init() -> (head, carry)`` senses at
+    t = 0 and initialises the controller and events; ``body(carry, k) -> (carry, out)`` is the
+    scan step at global step ``k`` (a time segment scans ``k0 + arange(seg)``; a step
+    ``k >= steps``, padding a ragged last segment, is inactive and leaves the carry's events as
+    they are). The controller is ``cfg.controller.name`` (``controllers.py``; its config
+    overrides are applied here).
 
     ``faults`` (a ``faults.FaultParams``, optional; ``scene.s_star`` already the taught one, see
     :func:`faulted_scene`): sensing faults in :func:`sense`; the controller is given the biased
@@ -249,29 +256,34 @@ def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array
     cfg = controllers.configure(cfg)
     init_fn, policy_step = controllers.policy(cfg)
     step_fn = controller_step or (lambda p, c, o, sc: policy_step(cfg, p, c, o, sc.s_star, sc.Z_star))
-    x0 = scene.start_state
     keys = jax.random.split(key, steps + 1)
-    obs0, proj0 = sense(cfg, scene, x0, jnp.zeros((), dtype), keys[0], faults)
-    c0 = init_fn(cfg, params, obs0, dtype, scene=scene) if controllers.privileged(cfg) else init_fn(cfg, params, obs0, dtype)
     ctl_scene = scene
-    extra0 = ()
     if faults is not None:
         from . import faults as flt
 
-        c0 = flt.bias_initial_depth(cfg, faults, c0)
         ctl_scene = scene.replace(Z_star=flt.biased_depth(faults, scene.Z_star))
-        extra0 = (flt.init_buffer(dtype),)
         act_keys = jax.random.split(jax.random.fold_in(key, flt.ACTUATOR_STREAM), steps)
-    ev0 = initial_events(scene.valid, dtype)
+
+    def init():
+        x0 = scene.start_state
+        obs0, proj0 = sense(cfg, scene, x0, jnp.zeros((), dtype), keys[0], faults)
+        c0 = init_fn(cfg, params, obs0, dtype, scene=scene) if controllers.privileged(cfg) else init_fn(cfg, params, obs0, dtype)
+        extra0 = ()
+        if faults is not None:
+            c0 = flt.bias_initial_depth(cfg, faults, c0)
+            extra0 = (flt.init_buffer(dtype),)
+        head = (x0, proj0.s, proj0.visible, true_clearance(cfg, scene, x0), target_points_at(scene, jnp.zeros((), dtype)))
+        return head, (x0, c0, obs0, initial_events(scene.valid, dtype)) + extra0
 
     def body(carry, k):
         x, cs, obs, ev = carry[:4]
-        active = ~ev.done
+        live = k < steps
+        active = ~ev.done & live
         u_c, cs_new, info = step_fn(params, cs, obs, ctl_scene)
         u = jnp.where(active, u_c, 0.0)
         u_applied, extra1 = u, ()
         if faults is not None:
-            u_f, buf1 = flt.actuate(faults, carry[4], u_c, act_keys[k])
+            u_f, buf1 = flt.actuate(faults, carry[4], u_c, act_keys[jnp.minimum(k, steps - 1)])
             extra1 = (jnp.where(active, buf1, carry[4]),)
             # one plant step on the selected input, the same graph as the fault-free one: XLA
             # contracts a*b+c to an FMA depending on the graph around it, so anything else (even
@@ -280,15 +292,24 @@ def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array
         x1 = jnp.where(active, plant_step(cfg, x, u_applied), x)
         cs_new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), cs_new, cs)
         t1 = (k + 1).astype(dtype) * cfg.sim.dt
-        obs1, proj1 = sense(cfg, scene, x1, t1, keys[k + 1], faults)
+        obs1, proj1 = sense(cfg, scene, x1, t1, keys[jnp.minimum(k + 1, steps)], faults)
         clr = true_clearance(cfg, scene, x1)
         err = rms_px(proj1.s, scene.s_star)
-        ev1 = update_events(cfg, ev, t1, err, jnp.abs(u_applied[0]), jnp.all(proj1.visible), clr, jnp.abs(u_applied[1]))
+        ev1 = update_events(cfg, ev.replace(done=~active), t1, err, jnp.abs(u_applied[0]), jnp.all(proj1.visible), clr,
+                            jnp.abs(u_applied[1]))
+        ev1 = ev1.replace(done=jnp.where(live, ev1.done, ev.done))
         out = (x1, proj1.s, proj1.visible, u, clr, active, info, target_points_at(scene, t1), u_applied)
         return (x1, cs_new, obs1, ev1) + extra1, out
 
-    carry, outs = jax.lax.scan(body, (x0, c0, obs0, ev0) + extra0, jnp.arange(steps))
-    head = (x0, proj0.s, proj0.visible, true_clearance(cfg, scene, x0), target_points_at(scene, jnp.zeros((), dtype)))
+    return init, body
+
+
+def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int, controller_step=None, faults=None):
+    """The scan of one episode (:func:`_episode_fns`); returns ``(head, outs, carry)``: the
+    sensing at t = 0, the per-step outputs and the final carry."""
+    init, body = _episode_fns(cfg, params, scene, key, steps, controller_step, faults)
+    head, carry0 = init()
+    carry, outs = jax.lax.scan(body, carry0, jnp.arange(steps))
     return head, outs, carry
 
 
@@ -333,7 +354,7 @@ def _metrics(cfg: Config, scene: Scene, head, outs, carry) -> EpisodeMetrics:
         valid=scene.valid,
         reason=end_reason(ev, reached, clr_end.m_c, cfg.sim.blocked_distance),
         final_corridor_m=clr_end.m_c,
-        rms_px_t=jnp.sqrt(err2),
+        rms_px_t=jnp.where(active, jnp.sqrt(err2), jnp.sqrt(err2[last])),
     )
 
 
@@ -396,16 +417,56 @@ def episode_metrics(cfg: Config, params: ctl.ControllerParams, scene: Scene, key
     return _metrics(cfg, scene, head, outs, carry)
 
 
-def _batched_metrics(cfg: Config, params, scenes: Scene, keys: Array, steps: int, faults=None):
-    if faults is not None:
-        g = lambda skf: episode_metrics(cfg, params, skf[0], skf[1], steps, skf[2])  # noqa: E731
-        if cfg.sim.batching == "map":
-            return jax.lax.map(g, (scenes, keys, faults), batch_size=cfg.sim.map_batch)
-        return jax.vmap(g)((scenes, keys, faults))
-    f = lambda sk: episode_metrics(cfg, params, sk[0], sk[1], steps)  # noqa: E731
+def _over_scenes(cfg: Config, f, *xs):
+    """``f`` over the leading (scene) axis of ``xs``: ``vmap``, or ``lax.map`` in batches of
+    ``sim.map_batch`` (``sim.batching``)."""
+    g = lambda a: f(*a)  # noqa: E731
     if cfg.sim.batching == "map":
-        return jax.lax.map(f, (scenes, keys), batch_size=cfg.sim.map_batch)
-    return jax.vmap(f)((scenes, keys))
+        return jax.lax.map(g, xs, batch_size=cfg.sim.map_batch)
+    return jax.vmap(g)(xs)
+
+
+def _chunk_init(cfg: Config, steps: int, params, scenes: Scene, keys: Array, faults=None):
+    """``(scenes, head, carry)`` of a chunk at t = 0 (``scenes`` with the taught s* of faulted episodes)."""
+    def one(scene, key, fp):
+        if fp is not None:
+            scene = faulted_scene(cfg, fp, scene)
+        head, carry = _episode_fns(cfg, params, scene, key, steps, faults=fp)[0]()
+        return scene, head, carry
+
+    return _over_scenes(cfg, one, scenes, keys, faults)
+
+
+def _chunk_segment(cfg: Config, steps: int, seg: int, params, scenes: Scene, keys: Array, faults, carry, k0: Array):
+    """``(carry, outs)``: steps ``k0 .. k0 + seg - 1`` of a chunk (the same scan body as one scan over
+    the episode; steps past ``steps`` are inactive padding), outputs ``(chunk, seg, ...)``."""
+    def one(scene, key, fp, c):
+        body = _episode_fns(cfg, params, scene, key, steps, faults=fp)[1]
+        return jax.lax.scan(body, c, k0 + jnp.arange(seg, dtype=jnp.int32))
+
+    return _over_scenes(cfg, one, scenes, keys, faults, carry)
+
+
+def _skipped_outputs(outs):
+    """The outputs of a segment skipped after every episode of the chunk ended: the last step's
+    outputs held, inactive, zero input. Frozen episodes give the same state, clearance and event
+    carry; the metrics read nothing else of an inactive step (``rms_px_t`` is held, not re-projected)."""
+    x, s, vis, u, clr, active, info, P, u_applied = jax.tree_util.tree_map(lambda a: jnp.repeat(a[:, -1:], a.shape[1], axis=1),
+                                                                          outs)
+    return (x, s, vis, jnp.zeros_like(u), clr, jnp.zeros_like(active), info, P, jnp.zeros_like(u_applied))
+
+
+def _chunk_metrics(cfg: Config, steps: int, scenes: Scene, head, carry, outs_list):
+    """:class:`EpisodeMetrics` of a chunk from its head, final carry and segment outputs (in order)."""
+    outs = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a, axis=1)[:, :steps], *outs_list)
+    return _over_scenes(cfg, lambda s, h, o, c: _metrics(cfg, s, h, o, c), scenes, head, outs, carry)
+
+
+def segment_steps(cfg: Config, steps: int | None = None) -> int:
+    """Steps per time segment of a chunk: ``sim.segment_s`` rounded up to whole steps, at most
+    the episode (``segment_s`` 0: one segment)."""
+    steps = cfg.sim.steps if steps is None else steps
+    return steps if cfg.sim.segment_s <= 0 else min(_steps(cfg, cfg.sim.segment_s), steps)
 
 
 def scene_mesh(devices=None):
@@ -414,25 +475,54 @@ def scene_mesh(devices=None):
     return jax.sharding.Mesh(np.asarray(devices), ("scenes",))
 
 
-@functools.lru_cache(maxsize=16)
-def make_batch_fn(cfg: Config, steps: int, mesh=None, faulted: bool = False):
-    """A jitted ``(params, scenes, keys) -> EpisodeMetrics`` for one chunk, sharded over ``mesh``
-    along the scene axis (replicated params). The chunk size must divide by the device count.
-    ``faulted``: ``(params, scenes, keys, faults) -> EpisodeMetrics`` with one ``faults.FaultParams``
-    per scene (traced: one compile serves every fault kind and level)."""
-    fn = functools.partial(_batched_metrics, cfg, steps=steps)
+class BatchFns(NamedTuple):
+    """The jitted pieces of one chunk (:func:`make_batch_fn`)."""
+
+    init: Callable  # (params, scenes, keys, faults) -> (scenes, head, carry)
+    segment: Callable  # (params, scenes, keys, faults, carry, k0) -> (carry, outs)
+    skipped: Callable  # (outs) -> outs of a skipped segment
+    metrics: Callable  # (scenes, head, carry, [outs, ...]) -> EpisodeMetrics
+    seg: int  # steps per segment
+    n_seg: int  # segments per episode (the last one padded when seg does not divide steps)
+
+
+def _core_config(cfg: Config) -> Config:
+    """``cfg`` with ``sim.segment_s`` at its default: what the pieces compile for (the segment
+    length is their own static argument), so every segment length shares init and metrics."""
+    default = type(cfg.sim)().segment_s
+    return cfg if cfg.sim.segment_s == default else replace(cfg, sim=replace(cfg.sim, segment_s=default))
+
+
+@functools.lru_cache(maxsize=32)
+def _jitted_pieces(cfg: Config, steps: int, mesh, faulted: bool, seg: int | None):
+    """``(init, skipped, metrics)`` (``seg`` None) or the segment function of ``seg`` steps, jitted
+    and sharded over ``mesh`` along the scene axis (replicated params and segment start)."""
+    sharded = mesh is not None and mesh.size > 1
     P = jax.sharding.PartitionSpec
-    if faulted:
-        if mesh is None or mesh.size == 1:
-            return jax.jit(lambda p, s, k, f: fn(p, s, k, faults=f))
-        shard = jax.sharding.NamedSharding(mesh, P("scenes"))
-        repl = jax.sharding.NamedSharding(mesh, P())
-        return jax.jit(lambda p, s, k, f: fn(p, s, k, faults=f), in_shardings=(repl, shard, shard, shard), out_shardings=shard)
-    if mesh is None or mesh.size == 1:
-        return jax.jit(lambda p, s, k: fn(p, s, k))
-    shard = jax.sharding.NamedSharding(mesh, P("scenes"))
-    repl = jax.sharding.NamedSharding(mesh, P())
-    return jax.jit(lambda p, s, k: fn(p, s, k), in_shardings=(repl, shard, shard), out_shardings=shard)
+    shard = jax.sharding.NamedSharding(mesh, P("scenes")) if sharded else None
+    repl = jax.sharding.NamedSharding(mesh, P()) if sharded else None
+    fs = shard if faulted else None
+
+    def jit(f, ins):
+        return jax.jit(f, in_shardings=ins, out_shardings=shard) if sharded else jax.jit(f)
+
+    if seg is not None:
+        return jit(functools.partial(_chunk_segment, cfg, steps, seg), (repl, shard, shard, fs, shard, repl))
+    return (jit(functools.partial(_chunk_init, cfg, steps), (repl, shard, shard, fs)),
+            jit(_skipped_outputs, (shard,)),
+            jit(functools.partial(_chunk_metrics, cfg, steps), (shard, shard, shard, shard)))
+
+
+def make_batch_fn(cfg: Config, steps: int, mesh=None, faulted: bool = False, seg: int | None = None) -> BatchFns:
+    """The jitted pieces of one chunk, sharded over ``mesh`` along the scene axis (replicated
+    params; the chunk size must divide by the device count): init at t = 0, a segment of ``seg``
+    steps (default :func:`segment_steps`), the outputs of a skipped segment, and the metrics.
+    ``faulted``: the pieces take one ``faults.FaultParams`` per scene (traced: one compile serves
+    every fault kind and level), else ``None`` in its place."""
+    seg = min(segment_steps(cfg, steps) if seg is None else max(int(seg), 1), steps)
+    core = _core_config(cfg)
+    init, skipped, metrics = _jitted_pieces(core, steps, mesh, faulted, None)
+    return BatchFns(init, _jitted_pieces(core, steps, mesh, faulted, seg), skipped, metrics, seg, -(-steps // seg))
 
 
 def pad_to(tree, n: int):
@@ -444,15 +534,36 @@ def pad_to(tree, n: int):
     return jax.tree_util.tree_map(pad, tree)
 
 
-_COMPILED: dict = {}  # compiled chunk functions, by (function, shapes): a second sweep does not recompile
+_COMPILED: dict = {}  # compiled chunk pieces, by (function, shapes): a second sweep does not recompile
+
+
+def _compiled(fn, args, cost: dict):
+    """``fn`` compiled for ``args`` (cached in :data:`_COMPILED`); compile time added to ``cost``."""
+    import time
+
+    sig = (fn, str(jax.tree_util.tree_structure(args)), tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves(args)))
+    c = _COMPILED.get(sig)
+    if c is None:
+        t0 = time.perf_counter()
+        c = _COMPILED[sig] = fn.lower(*args).compile()
+        cost["compile_s"] += time.perf_counter() - t0
+    return c
 
 
 def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None = None, mesh=None, progress=None, timings=None,
               faults=None):
     """Metrics for every scene, in chunks of ``sim.chunk_size`` (rounded up to a multiple of the
-    device count), each chunk one jitted, vmapped (and sharded) call. Identical per scene whatever
-    the chunking or sharding. ``progress(done, total)`` is called after each chunk; ``timings``
-    (a dict), if given, receives ``compile_s`` and ``run_s``.
+    device count), each chunk vmapped (or ``lax.map``-ped) and sharded, its episode scan run in time
+    segments of ``sim.segment_s`` (:func:`make_batch_fn`). A chunk stops once every episode in it
+    has ended (checked on the host after each segment); the skipped segments' outputs are the
+    frozen ones, so the metrics are those of running every step. Identical per scene whatever the
+    chunking, segment length or sharding (a sharded program is compiled differently: float32
+    round-off there, docs/simulation.md).
+
+    ``progress(done, total)`` is called after each segment, in scene-steps (``total`` = scenes x
+    steps; a chunk's skipped steps count as done when it stops). ``timings`` (a dict), if given,
+    receives ``compile_s``, ``run_s``, ``segments_run`` and ``segments_skipped`` (summed over
+    chunks; updated as the chunks run).
 
     ``faults``: one ``faults.FaultParams`` per scene (leading axis N), or None for the ``faults``
     section of ``cfg`` (realised per scene from ``keys``, as :func:`rollout` does; none by
@@ -468,30 +579,35 @@ def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None
     n = int(keys.shape[0])
     ndev = 1 if mesh is None else mesh.size
     chunk = int(math.ceil(min(cfg.sim.chunk_size, n) / ndev) * ndev)
-    fn = make_batch_fn(cfg, steps, mesh, faults is not None)
-    compiled = None
+    fns = make_batch_fn(cfg, steps, mesh, faults is not None)
+    cost = timings if timings is not None else {}
+    cost.update(compile_s=0.0, run_s=0.0, segments_run=0, segments_skipped=0)
     parts = []
-    t_compile = t_run = 0.0
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
+        t_chunk, c_chunk = time.perf_counter(), cost["compile_s"]
         sl = lambda a: a[start:stop]  # noqa: E731
         sc = pad_to(jax.tree_util.tree_map(sl, scenes), chunk)
         ks = pad_to(sl(keys), chunk)
-        args = (params, sc, ks) if faults is None else (params, sc, ks, pad_to(jax.tree_util.tree_map(sl, faults), chunk))
-        if compiled is None:
-            t0 = time.perf_counter()
-            sig = (fn, chunk, str(jax.tree_util.tree_structure(args)),
-                   tuple((a.shape, str(a.dtype)) for a in jax.tree_util.tree_leaves(args)))
-            compiled = _COMPILED.get(sig)
-            if compiled is None:
-                compiled = _COMPILED[sig] = fn.lower(*args).compile()
-            t_compile = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        out = compiled(*args)
+        fs = None if faults is None else pad_to(jax.tree_util.tree_map(sl, faults), chunk)
+        args = (params, sc, ks, fs)
+        sc_f, head, carry = _compiled(fns.init, args, cost)(*args)
+        outs = []
+        for j in range(fns.n_seg):
+            seg_args = (params, sc_f, ks, fs, carry, np.int32(j * fns.seg))
+            carry, o = _compiled(fns.segment, seg_args, cost)(*seg_args)
+            outs.append(o)
+            ended = bool(np.all(np.asarray(carry[3].done)))  # waits for the segment
+            skip = fns.n_seg - 1 - j if ended else 0
+            cost["segments_run"] += 1
+            cost["segments_skipped"] += skip
+            if progress is not None:
+                progress(start * steps + (stop - start) * (steps if skip else min((j + 1) * fns.seg, steps)), n * steps)
+            if skip:
+                outs += [_compiled(fns.skipped, (o,), cost)(o)] * skip
+                break
+        m_args = (sc_f, head, carry, outs)
+        out = _compiled(fns.metrics, m_args, cost)(*m_args)
         parts.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: stop - start], out))
-        t_run += time.perf_counter() - t0
-        if progress is not None:
-            progress(stop, n)
-    if timings is not None:
-        timings.update(compile_s=t_compile, run_s=t_run)
+        cost["run_s"] += time.perf_counter() - t_chunk - (cost["compile_s"] - c_chunk)
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)

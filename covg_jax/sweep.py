@@ -80,6 +80,9 @@ def summarize(cfg: Config, metrics: sim.EpisodeMetrics, seed: int, timings: dict
         "scene_steps_per_s": float(len(valid) * cfg.sim.steps / run_s) if run_s > 0 else float("nan"),
         "compile_s": timings.get("compile_s", float("nan")),
         "wall_s": timings.get("wall_s", float("nan")),
+        "segment_steps": int(sim.segment_steps(cfg)),
+        "segments_run": int(timings.get("segments_run", 0)),
+        "segments_skipped": int(timings.get("segments_skipped", 0)),
         "devices": int(devices),
     }
 
@@ -188,10 +191,12 @@ def run_sweep(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=scenes, unit="scene", desc=f"{cfg.controller.name} sweep")
+        bar = tqdm(total=scenes * cfg.sim.steps, unit="scene-step", unit_scale=True, desc=f"{cfg.controller.name} sweep")
 
-    def tick(done, total):
+    def tick(done, total):  # scene-steps, after each time segment (sim.run_batch)
         if bar is not None:
+            bar.set_postfix(scenes=f"{done // cfg.sim.steps}/{scenes}", skipped_segments=timings.get("segments_skipped", 0),
+                            refresh=False)
             bar.update(done - bar.n)
 
     try:
