@@ -2,6 +2,7 @@
 
     python experiments/bench_sweep.py [--scenes 1,256,1024,4096] [--steps 10] [--dtypes float32,float64]
                                       [--backend active_set] [--batching map] [--loop-scenes 2] [--loop-steps 10]
+                                      [--set controller.horizon=5 --set sim.dt=0.1]
 
 JAX sweep: `sim.run_batch` (the sweep harness of `covg sweep`, without scoring or figures) on
 random scenes (`sweep.make_scenes`) with the default controller of the config, its QP backend
@@ -34,6 +35,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import yaml
 
 jax.config.update("jax_enable_x64", True)
 
@@ -115,8 +117,15 @@ def main():
     ap.add_argument("--loop-steps", type=int, default=None, help="steps per scene of the user's loop (default --steps)")
     ap.add_argument("--loop-backends", default="daqp,osqp")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override (repeatable), e.g. --set controller.horizon=5 --set sim.dt=0.1 (a coarser prediction)")
     args = ap.parse_args()
     over = {"controller.qp.backend": args.backend, "sim.steps": args.steps}
+    for kv in args.set:
+        k, _, v = kv.partition("=")
+        if not k or not _:
+            ap.error(f"--set expects KEY=VALUE, got {kv!r}")
+        over[k] = yaml.safe_load(v)
     if args.batching:
         over["sim.batching"] = args.batching
     if args.chunk:
@@ -124,6 +133,8 @@ def main():
     cfg = replace(resolve_config(args.config), **over)
     counts = [int(c) for c in args.scenes.split(",") if c]
     dtypes = [d for d in args.dtypes.split(",") if d]
+    if args.set:
+        print("overrides: " + ", ".join(args.set))
     print(f"config {args.config}, controller {cfg.controller.name}, QP backend {args.backend}, batching {cfg.sim.batching} "
           f"(map batch {cfg.sim.map_batch}), chunk {cfg.sim.chunk_size}, {args.steps} steps, devices {jax.devices()}", flush=True)
     out: dict = {}
@@ -154,7 +165,7 @@ def main():
             out[f"user_loop_{b}_compile_s"] = round(r["compile_s"], 1)
     head_dt = "float32" if "float32" in dtypes else dtypes[0]
     head = max((r for r in rows if r["dtype"] == head_dt), key=lambda r: r["scenes"])
-    summary = {"scene_steps_per_s": round(head["rate"], 1), "headline": f"{head_dt}, {head['scenes']} scenes, {args.steps} steps"}
+    summary = {"scene_steps_per_s": round(head["rate"], 1), "headline": f"{head_dt}, {head['scenes']} scenes, {args.steps} steps", "overrides": args.set}
     print(f"{'dtype':8s} {'scenes':>7s} {'scene-steps/s':>14s} " + " ".join(f"{'x ' + b + ' loop':>12s}" for b in loops))
     for r in rows:
         print(f"{r['dtype']:8s} {r['scenes']:7d} {r['rate']:14.1f} " + " ".join(f"{r['rate'] / loops[b]['rate']:12.1f}" for b in loops))

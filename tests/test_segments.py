@@ -78,6 +78,9 @@ def test_segment_length_changes_nothing_and_finished_chunks_stop(tmp_path):
         assert _csv(tmp_path, f"e{s}", m) == _csv(tmp_path, "e", one)
 
 
+# slow (~30-60 s on 2 cores): the faulted program carries one extra buffer through the same segment
+# body; the fault-free identity is test_segment_length_changes_nothing_and_finished_chunks_stop
+@pytest.mark.slow
 def test_segments_with_faults_are_identical():
     """A faulted chunk (delay buffer in the carry, actuator keys by global step, taught s*)."""
     from covg_jax import faults
