@@ -7,9 +7,10 @@
 s >= 0, a status code, the iteration count and residuals).  Everything is pure jnp: it jits once per
 shape, vmaps, and never branches in Python on array values.
 
-Backends (``QPSettings.backend``, static):
+Backends (``QPSettings.backend``, static; the controller takes it from ``controller.qp.backend``,
+whose default is ``"active_set"``, docs/qp_solvers.md; a bare ``QPSettings()`` keeps ``"ipm"``):
 
-* ``"ipm"`` (default): our own dense Mehrotra predictor-corrector primal-dual interior point with a
+* ``"ipm"`` (the ``QPSettings`` default): our own dense Mehrotra predictor-corrector primal-dual interior point with a
   *fixed* number of iterations (``lax.fori_loop``), so that ``vmap`` pays no while-loop divergence.
   Iterates freeze once the problem is solved to ``tol``; ``iterations`` reports when that happened.
   The stopping test uses the largest complementarity product ``max(s * z)``, not the mean.
