@@ -562,8 +562,9 @@ def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None
 
     ``progress(done, total)`` is called after each segment, in scene-steps (``total`` = scenes x
     steps; a chunk's skipped steps count as done when it stops). ``timings`` (a dict), if given,
-    receives ``compile_s``, ``run_s``, ``segments_run`` and ``segments_skipped`` (summed over
-    chunks; updated as the chunks run).
+    receives ``compile_s``, ``run_s``, ``segments_run``, ``segments_skipped`` and
+    ``simulated_scene_steps`` (scene-steps actually run, padding scenes of a last chunk included;
+    summed over chunks; updated as the chunks run).
 
     ``faults``: one ``faults.FaultParams`` per scene (leading axis N), or None for the ``faults``
     section of ``cfg`` (realised per scene from ``keys``, as :func:`rollout` does; none by
@@ -581,7 +582,7 @@ def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None
     chunk = int(math.ceil(min(cfg.sim.chunk_size, n) / ndev) * ndev)
     fns = make_batch_fn(cfg, steps, mesh, faults is not None)
     cost = timings if timings is not None else {}
-    cost.update(compile_s=0.0, run_s=0.0, segments_run=0, segments_skipped=0)
+    cost.update(compile_s=0.0, run_s=0.0, segments_run=0, segments_skipped=0, simulated_scene_steps=0)
     parts = []
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
@@ -601,6 +602,7 @@ def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None
             skip = fns.n_seg - 1 - j if ended else 0
             cost["segments_run"] += 1
             cost["segments_skipped"] += skip
+            cost["simulated_scene_steps"] += chunk * fns.seg
             if progress is not None:
                 progress(start * steps + (stop - start) * (steps if skip else min((j + 1) * fns.seg, steps)), n * steps)
             if skip:

@@ -77,7 +77,10 @@ def summarize(cfg: Config, metrics: sim.EpisodeMetrics, seed: int, timings: dict
         "mean_min_clearance_m": rate(m.min_clearance_m),
         "median_rmse_px": float(np.median(np.asarray(m.rmse_px)[valid])) if n else float("nan"),
         "median_final_error_px": float(np.median(np.asarray(m.final_error_px)[valid])) if n else float("nan"),
+        # episode scene-steps (scenes x sim.steps, the steps a chunk skipped once all its episodes
+        # ended included) per second of run time, and the steps actually simulated per second
         "scene_steps_per_s": float(len(valid) * cfg.sim.steps / run_s) if run_s > 0 else float("nan"),
+        "simulated_scene_steps_per_s": float(timings.get("simulated_scene_steps", 0) / run_s) if run_s > 0 else float("nan"),
         "compile_s": timings.get("compile_s", float("nan")),
         "wall_s": timings.get("wall_s", float("nan")),
         "segment_steps": int(sim.segment_steps(cfg)),
