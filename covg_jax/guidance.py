@@ -40,7 +40,7 @@ from flax import struct
 from jax import Array
 
 from .config import GuidanceConfig
-from .lidar import _safe_norm, _safe_sqrt
+from .numerics import safe_norm, safe_sqrt
 
 
 def wrap(a: Array) -> Array:
@@ -72,7 +72,7 @@ def free_distances(points_w: Array, hit: Array, p: Array, dirs: Array, rho: floa
     t = rel @ dirs.T  # (B, K) along
     l = rel[:, 0:1] * dirs[None, :, 1] - rel[:, 1:2] * dirs[None, :, 0]  # (B, K) lateral (sign irrelevant)
     inside = hit[:, None] & (jnp.abs(l) < rho) & (t >= 0)  # a point behind the centre is moved away from
-    d = t - _safe_sqrt(rho * rho - l * l)  # finite gradient where the point is beside the disc
+    d = t - safe_sqrt(rho * rho - l * l)  # finite gradient where the point is beside the disc
     d = jnp.where(inside, d, cap)
     return jnp.clip(jnp.min(d, axis=0), 0.0, cap)
 
@@ -139,12 +139,12 @@ def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Arra
     seen = jnp.abs(rel) <= lidar_half_fov
     d = jnp.where(seen, d, jnp.minimum(d, cfg.unseen_free))
     to_g = g - p
-    dg = _safe_norm(to_g)
+    dg = safe_norm(to_g)
     travel = jnp.minimum(d, dg)
     O = p[None] + travel[:, None] * dirs
     blocked = segment_blocked(pts, hit, O, g, rho)
     anchor = jnp.where(have_prev, prev_choice, bearing_of(to_g, th))
-    J = (travel + _safe_norm(g[None] - O)
+    J = (travel + safe_norm(g[None] - O)
          + cfg.w_block * blocked
          + cfg.w_turn * jnp.abs(wrap(beta - anchor))
          + cfg.w_fov * jnp.maximum(jnp.abs(wrap(theta_target - beta)) - pan_max, 0.0)

@@ -22,6 +22,7 @@ from flax import struct
 from jax import Array
 
 from .config import LidarConfig
+from .numerics import safe_norm, safe_sqrt
 from .scene import Scene
 
 FAR = 1.0e6  # "large finite" value for masked beams and empty scenes (finite in float32 too)
@@ -65,16 +66,6 @@ def _cross(a: Array, b: Array) -> Array:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _safe_sqrt(x: Array) -> Array:
-    """sqrt(max(x, 0)) with a finite gradient at and below 0."""
-    pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
-
-
-def _safe_norm(v: Array) -> Array:
-    return _safe_sqrt(jnp.sum(v * v, axis=-1))
-
-
 def _polygon_edges(polygons: Array) -> tuple[Array, Array, Array]:
     """Edge starts a (M, V, 2), edge vectors e (M, V, 2) and a (M, V) mask of non-degenerate edges
     for polygons padded by repeating the last vertex (edge k: vertex k -> vertex k+1 mod V)."""
@@ -114,7 +105,7 @@ def ray_cast(scene: Scene, origin: Array, directions: Array) -> Array:
     c0 = jnp.sum(w * w, axis=-1) - rad**2  # (M,) > 0 outside
     tca = directions @ w.T  # (B, M)
     disc = tca**2 - c0
-    t_c = tca - _safe_sqrt(disc)
+    t_c = tca - safe_sqrt(disc)
     hit_c = (disc >= 0) & (t_c >= 0)
     t_circ = jnp.where(c0 <= 0, 0.0, jnp.where(hit_c, t_c, inf))
     t_circ = jnp.where(scene.circle_mask, t_circ, inf)
@@ -224,13 +215,13 @@ def clearances(scan: LidarScan, safety_radius: float, corridor_half_width: float
     dtype = scan.ranges.dtype
     far = jnp.asarray(FAR, dtype)
     o = scan.points
-    r = _safe_norm(o)
+    r = safe_norm(o)
     d = jnp.where(scan.hit, r - safety_radius, far)
     any_hit = jnp.any(scan.hit)
     d_min = jnp.where(any_hit, jnp.min(d), jnp.asarray(max_range - safety_radius, dtype))
     t, delta = o[:, 0], o[:, 1]
     in_corr = scan.hit & (t >= 0) & (jnp.abs(delta) <= corridor_half_width)
-    d_ray = jnp.where(in_corr, t - _safe_sqrt(corridor_half_width**2 - delta**2), far)
+    d_ray = jnp.where(in_corr, t - safe_sqrt(corridor_half_width**2 - delta**2), far)
     m_c = jnp.where(jnp.any(in_corr), jnp.maximum(jnp.min(d_ray), 0.0), jnp.asarray(max_range, dtype))
     return Clearance(d=d, d_min=d_min, m_c=m_c, d_ray=d_ray, in_corridor=in_corr, any_hit=any_hit)
 
@@ -242,7 +233,7 @@ def clearances(scan: LidarScan, safety_radius: float, corridor_half_width: float
 
 def circle_distances(circles: Array, xy: Array) -> Array:
     """Signed distance (M,) from world point ``xy`` (2,) to each circle [cx, cy, r] (< 0 inside)."""
-    return _safe_norm(xy - circles[:, :2]) - circles[:, 2]
+    return safe_norm(xy - circles[:, :2]) - circles[:, 2]
 
 
 def polygon_distances(polygons: Array, xy: Array) -> Array:
@@ -252,7 +243,7 @@ def polygon_distances(polygons: Array, xy: Array) -> Array:
     ee = jnp.sum(e * e, axis=-1)
     u = jnp.clip(jnp.sum((xy - a) * e, axis=-1) / jnp.where(good, ee, 1.0), 0.0, 1.0)
     u = jnp.where(good, u, 0.0)  # a zero-length edge is its vertex
-    dist = jnp.min(_safe_norm(xy - (a + u[..., None] * e)), axis=-1)
+    dist = jnp.min(safe_norm(xy - (a + u[..., None] * e)), axis=-1)
     return jnp.where(_inside_polygons(polygons, xy), -dist, dist)
 
 
