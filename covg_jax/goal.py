@@ -147,11 +147,11 @@ def gauss_newton(q: Array, x: Array, s: Array, visible: Array, K: camera.Intrins
         qn = qq + scale * dq
         return jnp.where(jnp.all(jnp.isfinite(qn)), qn, qq)
 
+    if q.ndim == 1:
+        return jax.lax.fori_loop(0, iterations, lambda _, qq: gn_step(qq), q)
     step = gn_step
     for _ in range(q.ndim - 1):
         step = jax.vmap(step)
-    if q.ndim == 1:
-        return jax.lax.fori_loop(0, iterations, lambda _, qq: gn_step(qq), q)
     its = jnp.asarray(iterations)
 
     def body(i, qq):

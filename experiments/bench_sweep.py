@@ -122,8 +122,8 @@ def main():
     args = ap.parse_args()
     over = {"controller.qp.backend": args.backend, "sim.steps": args.steps}
     for kv in args.set:
-        k, _, v = kv.partition("=")
-        if not k or not _:
+        k, sep, v = kv.partition("=")
+        if not k or not sep:
             ap.error(f"--set expects KEY=VALUE, got {kv!r}")
         over[k] = yaml.safe_load(v)
     if args.batching:
