@@ -453,6 +453,7 @@ class GuidanceConfig:
     arrive_radius: float = _f(0.02, ge=0.0)  # m: the heading is left free within this
     q_speed: float = _f(2.0, ge=0.0)  # weight of (v_i - v_ref)^2 in the QP
     base_tracking: float = _f(0.0, ge=0.0, le=1.0)  # base columns of the feature-tracking cost (1: eq. 24 as printed)
+    terminal_base_tracking: float = _f(0.0, ge=0.0, le=1.0)  # base columns of the terminal (critic) cost, eq. 38 (D9)
     goal_iterations: int = _f(3, ge=1)  # Gauss-Newton iterations per step (warm start)
     goal_init_iterations: int = _f(12, ge=1)  # ... from the cold initial guess
     goal_accept_px: float = _f(5.0, gt=0.0)  # RMS reprojection residual above which the goal estimate is rejected

@@ -316,7 +316,7 @@ def prepare(
         v_target = jnp.where(use_goal, gc.feature_feedforward, 0.0) * jnp.concatenate([goal_v, jnp.zeros(1, dtype)])
         goal_terms = dict(v_ref=gd.v_ref, q_speed=gc.q_speed * use_goal.astype(dtype),
                           heading_scale=jnp.where(use_goal, gd.heading_weight, 1.0),
-                          base_tracking=gc.base_tracking,
+                          base_tracking=gc.base_tracking, terminal_base_tracking=gc.terminal_base_tracking,
                           target_velocity=v_target if gc.feature_feedforward > 0 else None)
     prob = mpc.assemble(
         cfg, K, geom, limits, x, s, Z_qp, visible, s_star, theta_ref, cstate.u_last, U_bar, P_track, Z_star, corridor_margin=clr.m_c,

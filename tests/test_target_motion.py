@@ -121,3 +121,23 @@ def test_goal_velocity_estimate_follows_a_translating_target():
     est = np.asarray(traj.info.goal_v)[-50:]  # the last second, after 5 filter time constants
     np.testing.assert_allclose(est.mean(0), np.asarray(v[:2]), atol=0.02)
     assert dataclasses.is_dataclass(traj.info)
+
+
+def test_terminal_base_tracking_adds_the_base_columns_to_the_critic_term_only():
+    """D9 (docs/training.md): ``terminal_base_tracking`` scales the base columns of the terminal
+    (critic) cost alone: equal to ``base_tracking`` it is the problem without it; its effect on the
+    Hessian is exactly T_H^T P T_H with the base columns scaled, the tracking stages unchanged."""
+    state, s, Z, U_bar, _ = _context(2)
+    common = dict(cfg=CFG, K=K, geom=GEOM, limits=LIM, state=state, s=s, Z=Z, visible=jnp.ones(4, bool), s_star=s + 3.0,
+                  theta_ref=state[2], u_last=jnp.zeros(4, DT), U_bar=U_bar, P_track=2.0 * jnp.eye(8, dtype=DT),
+                  base_tracking=0.0)
+    plain = mpc.assemble(**common)
+    same = mpc.assemble(**common, terminal_base_tracking=0.0)
+    np.testing.assert_array_equal(np.asarray(plain.H), np.asarray(same.H))
+    full = mpc.assemble(**common, terminal_base_tracking=1.0)
+    pred = mpc.predict(CFG, K, GEOM, LIM, state, s, Z, U_bar)
+    T_full = mpc._stack_T(pred.A, CFG.sim.dt) / CFG.controller.pixel_scale
+    n = 4 * H
+    col0 = jnp.tile(jnp.asarray([0.0, 0.0, 1.0, 1.0], DT), H)
+    d = 2.0 * 2.0 * (T_full[H].T @ T_full[H] - (T_full[H] * col0).T @ (T_full[H] * col0))  # 2 (quadratic form) x P
+    np.testing.assert_allclose(np.asarray(full.H[:n, :n] - plain.H[:n, :n]), np.asarray(d), rtol=1e-9, atol=1e-9)
