@@ -405,6 +405,22 @@ def rollout(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array,
     return traj, _metrics(cfg, scene, head, outs, carry)
 
 
+@functools.partial(jax.jit, static_argnums=(0,))
+def episode_observations(cfg: Config, scene: Scene, key: Array, traj: Trajectory, faults=None) -> ctl.Observation:
+    """The observations the controller of :func:`rollout` received at each step k = 0..T-1
+    (stacked, leading axis T): :func:`sense` at ``traj.states[k]``, ``t = k dt``, with the
+    episode's per-step keys (``jax.random.split(key, T + 1)``, the schedule of
+    :func:`_episode_fns`) and its faults; what a robot would have recorded (``covg_jax.bag``)."""
+    steps = int(traj.u.shape[0])
+    dtype = scene.start_state.dtype
+    faults = _resolve_faults(cfg, faults, key, dtype)
+    if faults is not None:
+        scene = faulted_scene(cfg, faults, scene)
+    keys = jax.random.split(key, steps + 1)[:steps]
+    t = jnp.arange(steps).astype(dtype) * cfg.sim.dt
+    return jax.vmap(lambda x, tt, k: sense(cfg, scene, x, tt, k, faults)[0])(traj.states[:steps], t, keys)
+
+
 def episode_metrics(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int | None = None,
                     faults=None) -> EpisodeMetrics:
     """Metrics of one episode without keeping the trajectory (what sweeps vmap); ``faults`` as

@@ -35,46 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from covg_jax.export import OnlineController  # noqa: E402
-
-
-class LoopCore:
-    """Latest-sample buffers + one guarded ``OnlineController.step`` per tick (middleware
-    independent). Every tick publishes a command: a missing or stale input is passed to the
-    guard as missing (features older than ``max_feature_age`` -> ``target_lost``; no scan ->
-    ``lidar_missing``; no encoders/odometry -> NaN -> safe stop), never skipped."""
-
-    def __init__(self, controller: OnlineController, max_feature_age: float | None = None):
-        self.ctl = controller
-        self.max_feature_age = max_feature_age if max_feature_age is not None else 3 * controller.cfg.sim.dt
-        self.pixels = None
-        self.stamp = None
-        self.ranges = None
-        self.gimbal = None
-        self.pose = None
-
-    def on_features(self, values, stamp: float):
-        self.pixels, self.stamp = np.asarray(values, float), float(stamp)
-
-    def on_scan(self, ranges):
-        self.ranges = np.asarray(ranges, float)
-
-    def on_joints(self, pan: float, tilt: float):
-        self.gimbal = np.asarray([pan, tilt], float)
-
-    def on_odom(self, x: float, y: float, theta: float):
-        self.pose = np.asarray([x, y, theta], float)
-
-    def tick(self, now: float):
-        """Returns ``(u, status)``: ``u = [v, omega, psi_dot, phi_dot]`` for the clock time ``now`` (s)."""
-        fresh = self.stamp is not None and 0.0 <= now - self.stamp <= self.max_feature_age
-        u = self.ctl.step(
-            self.pixels if fresh else None,
-            self.gimbal if self.gimbal is not None else (np.nan, np.nan),
-            timestamp=now,
-            base_pose=self.pose if self.pose is not None else (np.nan, np.nan, np.nan),
-            lidar_ranges=self.ranges,
-        )
-        return u, self.ctl.status
+from covg_jax.loop import LoopCore  # noqa: E402  (the ROS-free part, shared with `covg replay`)
 
 
 def quaternion_yaw(q) -> float:
