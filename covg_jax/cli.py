@@ -8,6 +8,11 @@
                                       summary.json and figures in DIR
     covg run CONFIG [--out DIR] [--controller NAME] [--seed S]
                                       one episode of the configured scene and the paper's figure kinds
+    covg run CONFIG --bag DIR         ... and the episode as a ROS 2 bag (rosbag2, MCAP; docs/bags.md)
+    covg replay BAG [--bundle DIR] [--out DIR] [--topic ROLE=NAME]
+                                      a recorded bag through the online controller: commands, statuses,
+                                      latency and error plots in DIR
+    covg bag-info BAG                 topics, types and message counts of a bag
     covg robustness CONFIG [--out DIR] [--scenes N] [--methods A,B] [--kinds K,L] [--levels 0,1,2]
                                       success / collision versus fault level (docs/robustness.md)
 
@@ -70,6 +75,8 @@ def _cmd_sweep(args) -> int:
     cfg = resolve_config(args.config)
     if args.scenes < 1:
         raise ConfigError("--scenes", args.scenes, "must be >= 1")
+    if args.bag_episodes < 0:
+        raise ConfigError("--bag-episodes", args.bag_episodes, "must be >= 0")
     if args.steps is not None:
         cfg = replace(cfg, **{"sim.steps": args.steps})
     controllers.configure(cfg, args.controller)  # unknown names fail here, before any compilation
@@ -77,6 +84,7 @@ def _cmd_sweep(args) -> int:
     summary = sweep.run_sweep(
         cfg, scenes=args.scenes, seed=args.seed, out_dir=args.out, controller=args.controller, fixed=args.fixed_scene, dtype=dtype,
         progress=not args.no_progress, plot_episodes=args.plot_episodes, params="untrained" if args.untrained else None,
+        bag_episodes=args.bag_episodes,
     )
     print(json.dumps(summary, indent=2))
     print(f"wrote {args.out}/per_scene.csv, summary.json and figures")
@@ -99,8 +107,24 @@ def _cmd_run(args) -> int:
     from .sweep import resolve_params
 
     params, source = resolve_params(cfg, "untrained" if args.untrained else None, dtype)
-    traj, m = sim.rollout(cfg, params, scene, jax.random.PRNGKey(args.seed))
+    key = jax.random.PRNGKey(args.seed)
+    traj, m = sim.rollout(cfg, params, scene, key)
     paths = plots.run_figures(cfg, scene, traj, args.out)
+    if args.bag:
+        from pathlib import Path
+
+        from . import bag
+        from .fsutil import atomic_folder
+
+        obs = sim.episode_observations(cfg, scene, key, traj)
+        dest = Path(args.bag)
+        with atomic_folder(dest, "bag-partial") as tmp:  # rosbags writes a new folder: inside the partial one
+            bag.write_episode_bag(tmp / dest.name, cfg, scene, traj, obs, {"seed": args.seed})
+        inner = dest / dest.name
+        for f in inner.iterdir():  # the bag folder itself at DIR (metadata.yaml + .mcap)
+            f.rename(dest / f.name)
+        inner.rmdir()
+        paths.append(dest)
     outcome = sim.REASONS[int(m.reason)]
     print(json.dumps({
         "controller": cfg.controller.name, "params": source, "outcome": outcome, "steps": int(m.steps),
@@ -110,6 +134,53 @@ def _cmd_run(args) -> int:
         "qp_failures": int(m.qp_failures), "fov_violation_steps": int(m.fov_violation_steps),
     }, indent=2))
     print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+def _cmd_replay(args) -> int:
+    from pathlib import Path
+
+    from . import bag
+    from .export import BundleError, OnlineController
+
+    try:
+        topics = bag.parse_topics(args.topic)
+        data = bag.read_bag(args.bag, topics)
+        if data.truncated:
+            print(f"warning: bag {args.bag} is cut short: {data.truncated}; replaying up to the cut", file=sys.stderr)
+        oc = OnlineController.load(args.bundle, use_function=args.use_function, dtype=args.dtype)
+    except (bag.BagError, BundleError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    from tqdm import tqdm
+
+    bar = None if args.no_progress else tqdm(unit="tick", desc="replay")
+
+    def tick(k, n):
+        if bar is not None:
+            bar.total = n
+            bar.update(k - bar.n)
+
+    try:
+        res = bag.replay(data, oc, progress=tick)
+    finally:
+        if bar is not None:
+            bar.close()
+    out = Path(args.out or f"out/replay_{Path(args.bag).name}")
+    summary = bag.write_replay(out, data, res, oc)
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {out}: commands.csv, commands_bag/, replay.json, error.png, commands.png")
+    return 0
+
+
+def _cmd_bag_info(args) -> int:
+    from . import bag
+
+    try:
+        print(json.dumps(bag.bag_info(args.bag), indent=2))
+    except bag.BagError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -198,6 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--float64", action="store_true", help="run in float64 (default float32)")
     w.add_argument("--plot-episodes", type=int, default=8, help="episodes re-run with trajectories for the figures")
     w.add_argument("--untrained", action="store_true", help="the untrained default parameters, not the committed trained bundle")
+    w.add_argument("--bag-episodes", type=int, default=0, metavar="N",
+                   help="also write the first N episodes as ROS 2 bags in OUT/bags/ (docs/bags.md)")
     w.add_argument("--no-progress", action="store_true")
     w.set_defaults(func=_cmd_sweep)
 
@@ -209,7 +282,26 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="out/run")
     r.add_argument("--float64", action="store_true")
     r.add_argument("--untrained", action="store_true", help="the untrained default parameters, not the committed trained bundle")
+    r.add_argument("--bag", default=None, metavar="DIR", help="also write the episode as a ROS 2 bag (rosbag2, MCAP storage) at DIR")
     r.set_defaults(func=_cmd_run)
+
+    from pathlib import Path as _Path
+
+    rp = sub.add_parser("replay", help="feed a recorded ROS 2 bag through the online controller (docs/bags.md)")
+    rp.add_argument("bag", help="a rosbag2 folder (MCAP storage) or one .mcap file")
+    rp.add_argument("--bundle", default=str(_Path(__file__).resolve().parent.parent / "checkpoints" / "paper_sim"),
+                    help="the parameter bundle to run (default: the committed checkpoints/paper_sim)")
+    rp.add_argument("--out", default=None, help="output folder (default out/replay_<bag name>)")
+    rp.add_argument("--topic", action="append", default=[], metavar="ROLE=NAME",
+                    help="topic of a role (features, scan, joints, odom, cmd_vel, gimbal_cmd, status); repeatable")
+    rp.add_argument("--dtype", default=None, choices=("float32", "float64"), help="controller precision (default: the bundle's)")
+    rp.add_argument("--use-function", action="store_true", help="run the bundle's serialized jax.export step")
+    rp.add_argument("--no-progress", action="store_true")
+    rp.set_defaults(func=_cmd_replay)
+
+    bi = sub.add_parser("bag-info", help="topics, types and message counts of a ROS 2 bag")
+    bi.add_argument("bag", help="a rosbag2 folder")
+    bi.set_defaults(func=_cmd_bag_info)
 
     q = sub.add_parser("reproduce", help="regenerate a paper's tables and figures (paper-a: CoVG-MPC; paper-b: IBVS-NMPC)")
     q.add_argument("target", choices=("paper-a", "paper-b"))

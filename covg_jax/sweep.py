@@ -166,6 +166,7 @@ def run_sweep(
     params: ctl.ControllerParams | str | None = None,
     oracle: bool = True,
     worst: int = 8,
+    bag_episodes: int = 0,
 ) -> dict:
     """Run the sweep; write ``per_scene.csv``, ``summary.json`` and figures to ``out_dir``.
 
@@ -175,7 +176,8 @@ def run_sweep(
     ``oracle``: score against the privileged planner (``scoring``): per-scene oracle solvability,
     oracle path length and SPL in ``per_scene.csv``, ``mean_spl`` and the oracle counts in
     ``summary.json``; the reason rates are always there. ``worst``: episodes in
-    ``worst_episodes.png`` (failures first, then the highest final error).
+    ``worst_episodes.png`` (failures first, then the highest final error). ``bag_episodes``: the
+    first N episodes also as ROS 2 bags in ``out_dir/bags/episode_000`` ... (``covg_jax.bag``).
 
     Outputs are written to a hidden partial folder beside ``out_dir`` and moved into place in one
     rename at the end: an interrupted sweep (Ctrl-C, a crash) leaves the previous complete outputs
@@ -238,6 +240,12 @@ def run_sweep(
             if len(idx):
                 plots.worst_episodes(cfg, part(sub_all, k, len(both)), part(trajs_all, k, len(both)),
                                      [episode_title(metrics, int(i), extra) for i in idx], partial / "worst_episodes.png")
+        if bag_episodes > 0:
+            from . import bag
+
+            nb = min(bag_episodes, scenes)
+            bag.record_episodes(partial / "bags", cfg, jax.tree_util.tree_map(lambda a: a[:nb], sc), keys[:nb], params)
+            summary["bag_episodes"] = nb
         summary["wall_s"] = time.perf_counter() - t_start
         (partial / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
