@@ -367,15 +367,51 @@ DECODE = {
 }
 
 
+def _records(f: Path, stop: list):
+    """The MCAP records of ``f`` in file order (the ``mcap`` library's stream reader, chunks
+    opened, CRCs checked). Where the stream breaks, the reason is appended to ``stop``; if the
+    break is a cut inside an uncompressed chunk (the last chunk of an interrupted recording; rosbags
+    writes 1 MiB chunks), the whole records before the cut in that chunk are yielded too."""
+    import io
+    import struct
+
+    from mcap.stream_reader import StreamReader
+
+    blob = f.read_bytes()
+    try:
+        yield from StreamReader(io.BytesIO(blob), skip_magic=False, emit_chunks=False, validate_crcs=True).records
+        return
+    except Exception as e:  # noqa: BLE001 - every way a cut or damaged file fails
+        what = str(e).splitlines()[0][:120] if str(e) else ""
+        stop.append(f"{type(e).__name__}{': ' + what if what else ''}")
+    # locate the first incomplete top-level record (opcode u8, length u64): a cut file ends inside it
+    off = 8
+    while off + 9 <= len(blob):
+        op, ln = struct.unpack_from("<BQ", blob, off)
+        if off + 9 + ln <= len(blob):
+            off += 9 + ln
+            continue
+        if op != 0x06 or off + 9 + 32 > len(blob):  # not a chunk, or cut inside its header
+            return
+        p = off + 9 + 28  # chunk: start u64, end u64, uncompressed size u64, crc u32, compression string
+        (clen,) = struct.unpack_from("<I", blob, p)
+        if clen != 0 or p + 4 + 8 > len(blob):  # a compressed chunk cannot be opened part-way
+            return
+        part = blob[p + 4 + 8:]
+        try:
+            yield from StreamReader(io.BytesIO(part), skip_magic=True, validate_crcs=False).records
+        except Exception:  # noqa: BLE001 - the cut itself
+            pass
+        return
+
+
 def read_bag(path: str | Path, topics: dict | None = None, required=INPUTS) -> BagData:
     """Decode a rosbag2 (MCAP storage) or a bare ``.mcap`` file: the messages of the roles in
     ``topics`` (default :data:`TOPICS`), in the file's order, checked: every ``required`` role has
     messages of its type and strictly increasing log times. A file cut short (or damaged past some
     point) is read up to the last whole message before it (``truncated`` says where); anything
     else wrong is a :class:`BagError` with a one-line message."""
-    from mcap.exceptions import McapError
     from mcap.records import Channel, Message, Schema
-    from mcap.stream_reader import StreamReader
 
     path = Path(path)
     topics = topics or TOPICS
@@ -389,31 +425,28 @@ def read_bag(path: str | Path, topics: dict | None = None, required=INPUTS) -> B
     truncated = None
     for f in files:
         count = 0
-        try:
-            with open(f, "rb") as fh:
-                for rec in StreamReader(fh, skip_magic=False, emit_chunks=False, validate_crcs=True).records:
-                    if isinstance(rec, Schema):
-                        schemas[rec.id] = rec.name
-                    elif isinstance(rec, Channel):
-                        channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
-                        found.setdefault(rec.topic, [schemas.get(rec.schema_id, ""), 0])
-                    elif isinstance(rec, Message):
-                        topic, mtype = channels.get(rec.channel_id, (None, None))
-                        if topic is None:
-                            raise McapError(f"message on unknown channel {rec.channel_id}")
-                        found[topic][1] += 1
-                        count += 1
-                        role = by_topic.get(topic)
-                        if role is not None and mtype == TYPES[role]:
-                            raw[role][0].append(int(rec.log_time))
-                            raw[role][1].append(bytes(rec.data))
-        except Exception as e:  # noqa: BLE001 - every way a cut or damaged file fails: keep what was read
-            if count == 0 and not channels and isinstance(e, (McapError, ValueError, EOFError)) and f.stat().st_size < 8:
-                raise BagError(f"bag {path}: {f.name} is not an MCAP file ({f.stat().st_size} bytes)") from None
-            what = str(e).splitlines()[0] if str(e) else type(e).__name__
-            truncated = f"{f.name}: read stopped after {count} messages ({type(e).__name__}: {what[:120]})"
+        stop = []
+        for rec in _records(f, stop):
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec.name
+            elif isinstance(rec, Channel):
+                channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
+                found.setdefault(rec.topic, [schemas.get(rec.schema_id, ""), 0])
+            elif isinstance(rec, Message):
+                topic, mtype = channels.get(rec.channel_id, (None, None))
+                if topic is None:
+                    stop.append(f"a message on an undeclared channel {rec.channel_id}")
+                    break
+                found[topic][1] += 1
+                count += 1
+                role = by_topic.get(topic)
+                if role is not None and mtype == TYPES[role]:
+                    raw[role][0].append(int(rec.log_time))
+                    raw[role][1].append(bytes(rec.data))
+        if stop:
             if count == 0 and not channels:
-                raise BagError(f"bag {path}: {f.name} is not a readable MCAP file ({type(e).__name__}: {what[:120]})") from None
+                raise BagError(f"bag {path}: {f.name} is not a readable MCAP file ({stop[0]})")
+            truncated = f"{f.name}: read stopped after {count} messages ({stop[0]})"
             break
     series = {}
     for role, (t, data) in raw.items():
