@@ -193,3 +193,28 @@ def test_fuzzed_bags_never_fail_other_than_with_a_bag_error(recorded, controller
     assert np.all(np.isfinite(res.u))
     lim = kin.Limits.from_config(CFG.robot, jnp.float64)
     assert np.all(res.u <= np.asarray(lim.u_max) + 1e-9) and np.all(res.u >= np.asarray(lim.u_min) - 1e-9)
+
+
+def test_covg_run_bag_writes_a_readable_bag(tmp_path, capsys):
+    """The README's record command: `covg run CONFIG --bag DIR` (float32 here)."""
+    dest = tmp_path / "run_bag"
+    assert cli.main(["run", "paper_sim", "--steps", "20", "--out", str(tmp_path / "run"), "--bag", str(dest)]) == 0
+    assert sorted(p.name for p in dest.iterdir()) == ["metadata.yaml", "run_bag.mcap"]
+    info = bag.bag_info(dest)
+    assert info["topics"]["/scan"]["messages"] == 20 and info["topics"]["/covg/features"]["type"] == bag.TYPES["features"]
+    d = bag.read_bag(dest)
+    assert d.custom["seed"] == 0 and d.custom["controller"] == CFG.controller.name
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no partial folder left
+
+
+# slow (a sweep compile, ~40 s): the same writer as `covg run --bag` above, called per episode
+@pytest.mark.slow
+def test_sweep_bag_episodes(tmp_path):
+    out = tmp_path / "sweep"
+    assert cli.main(["sweep", "paper_sim", "--scenes", "3", "--steps", "20", "--out", str(out), "--bag-episodes", "2",
+                     "--plot-episodes", "0", "--no-progress"]) == 0
+    bags = sorted(p.name for p in (out / "bags").iterdir())
+    assert bags == ["episode_000", "episode_001"]
+    for b in bags:
+        d = bag.read_bag(out / "bags" / b)
+        assert len(d.series["features"].t_ns) <= 20 and d.custom["scene_index"] == int(b[-3:])
