@@ -202,6 +202,12 @@ def test_covg_run_bag_writes_a_readable_bag(tmp_path, capsys):
     assert sorted(p.name for p in dest.iterdir()) == ["metadata.yaml", "run_bag.mcap"]
     info = bag.bag_info(dest)
     assert info["topics"]["/scan"]["messages"] == 20 and info["topics"]["/covg/features"]["type"] == bag.TYPES["features"]
+    from mcap.reader import make_reader
+
+    with open(dest / "run_bag.mcap", "rb") as fh:  # the format's own reader, through the summary section
+        summary = make_reader(fh).get_summary()
+        per_topic = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+    assert per_topic == {k: v["messages"] for k, v in info["topics"].items()}
     d = bag.read_bag(dest)
     assert d.custom["seed"] == 0 and d.custom["controller"] == CFG.controller.name
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no partial folder left
