@@ -28,7 +28,7 @@ import sys
 
 import yaml
 
-from .config import ConfigError, config_to_dict, resolve_config
+from covg_jax.config import ConfigError, config_to_dict, resolve_config
 
 
 def _cmd_check_config(args) -> int:
@@ -41,15 +41,15 @@ def _cmd_check_config(args) -> int:
 def _cmd_show_scene(args) -> int:
     import jax
 
-    from . import plots
-    from .scene import scene_from_config
+    from covg_jax.sim import plots
+    from covg_jax.model.scene import scene_from_config
 
     cfg = resolve_config(args.config)
     if args.seed is None:
         scene = scene_from_config(cfg)
         title = f"{args.config}: configured scene"
     else:
-        from .scene_sampler import sample_scene
+        from covg_jax.sim.scene_sampler import sample_scene
 
         scene = sample_scene(jax.random.PRNGKey(args.seed), cfg)
         title = f"{args.config}: random scene, seed {args.seed}" + ("" if bool(scene.valid) else " (REJECTED draw)")
@@ -69,8 +69,9 @@ def _dtype(args):
 
 
 def _cmd_sweep(args) -> int:
-    from . import controllers, sweep
-    from .config import replace
+    from covg_jax.control import controllers
+    from covg_jax.sim import sweep
+    from covg_jax.config import replace
 
     cfg = resolve_config(args.config)
     if args.scenes < 1:
@@ -94,17 +95,18 @@ def _cmd_sweep(args) -> int:
 def _cmd_run(args) -> int:
     import jax
 
-    from . import controllers, plots, sim
-    from .scene import scene_from_config
+    from covg_jax.control import controllers
+    from covg_jax.sim import plots, episode as sim
+    from covg_jax.model.scene import scene_from_config
 
     cfg = controllers.configure(resolve_config(args.config), args.controller)
     if args.steps is not None:
-        from .config import replace
+        from covg_jax.config import replace
 
         cfg = replace(cfg, **{"sim.steps": args.steps})
     dtype = _dtype(args)
     scene = scene_from_config(cfg, dtype)
-    from .sweep import resolve_params
+    from covg_jax.sim.sweep import resolve_params
 
     params, source = resolve_params(cfg, "untrained" if args.untrained else None, dtype)
     key = jax.random.PRNGKey(args.seed)
@@ -113,8 +115,8 @@ def _cmd_run(args) -> int:
     if args.bag:
         from pathlib import Path
 
-        from . import bag
-        from .fsutil import atomic_folder
+        from covg_jax import bag
+        from covg_jax.fsutil import atomic_folder
 
         obs = sim.episode_observations(cfg, scene, key, traj)
         dest = Path(args.bag)
@@ -140,8 +142,10 @@ def _cmd_run(args) -> int:
 def _cmd_replay(args) -> int:
     from pathlib import Path
 
-    from . import bag
-    from .export import BundleError, OnlineController
+    from covg_jax import bag
+    from covg_jax.deploy import replay as replay_mod
+    from covg_jax.bundle import BundleError
+    from covg_jax.deploy.online import OnlineController
 
     try:
         topics = bag.parse_topics(args.topic)
@@ -162,19 +166,19 @@ def _cmd_replay(args) -> int:
             bar.update(k - bar.n)
 
     try:
-        res = bag.replay(data, oc, progress=tick)
+        res = replay_mod.replay(data, oc, progress=tick)
     finally:
         if bar is not None:
             bar.close()
     out = Path(args.out or f"out/replay_{Path(args.bag).name}")
-    summary = bag.write_replay(out, data, res, oc)
+    summary = replay_mod.write_replay(out, data, res, oc)
     print(json.dumps(summary, indent=2))
     print(f"wrote {out}: commands.csv, commands_bag/, replay.json, error.png, commands.png")
     return 0
 
 
 def _cmd_bag_info(args) -> int:
-    from . import bag
+    from covg_jax import bag
 
     try:
         print(json.dumps(bag.bag_info(args.bag), indent=2))
@@ -188,7 +192,7 @@ def _cmd_reproduce(args) -> int:
     from pathlib import Path
 
     if args.target == "paper-a":
-        from . import reproduce
+        from covg_jax.studies import reproduce
 
         if args.scenes < 1 or args.hw_reps < 1:
             raise ConfigError("--scenes/--hw-reps", (args.scenes, args.hw_reps), "must be >= 1")
@@ -200,7 +204,7 @@ def _cmd_reproduce(args) -> int:
         print((out / "report.md").read_text())
         print(json.dumps(summary["timings"]))
         return 0
-    from .nmpc import cli as nmpc_cli
+    from covg_jax.nmpc import cli as nmpc_cli
 
     out = Path(args.out or "out/paper_b")
     summary = nmpc_cli.reproduce(out, quick=args.quick, runs=args.runs)
@@ -209,8 +213,8 @@ def _cmd_reproduce(args) -> int:
 
 
 def _cmd_robustness(args) -> int:
-    from . import robustness
-    from .config import replace
+    from covg_jax.studies import robustness
+    from covg_jax.config import replace
 
     cfg = resolve_config(args.config)
     over: dict = {}
@@ -256,7 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="scene.png")
     s.set_defaults(func=_cmd_show_scene)
 
-    from .controllers import NAMES
+    from covg_jax.control.controllers import NAMES
 
     w = sub.add_parser("sweep", help="closed-loop episodes over many scenes")
     w.add_argument("config", nargs="?", default="paper_sim")
@@ -329,8 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-progress", action="store_true")
     b.set_defaults(func=_cmd_robustness)
 
-    from . import train_cli
-    from .nmpc import cli as nmpc_cli
+    from covg_jax import train_cli
+    from covg_jax.nmpc import cli as nmpc_cli
 
     train_cli.register(sub)  # covg train, covg export (docs/training.md, docs/export.md)
     nmpc_cli.register(sub)  # covg iss-bound (paper B, docs/paper_b.md)

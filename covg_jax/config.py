@@ -583,16 +583,16 @@ class RobustnessConfig:
     params: str = _f("untrained", choices=("untrained", "trained"))  # CoVG-MPC parameters
 
     def _check(self, path: str) -> None:
-        from . import controllers, faults
+        from covg_jax import names
 
         for i, m in enumerate(self.methods):
-            if m not in controllers.NAMES:
-                raise ConfigError(f"{path}.methods[{i}]", m, f"unknown controller; choose from {list(controllers.NAMES)}")
+            if m not in names.NAMES:
+                raise ConfigError(f"{path}.methods[{i}]", m, f"unknown controller; choose from {list(names.NAMES)}")
         if not self.methods:
             raise ConfigError(f"{path}.methods", self.methods, "needs at least one method")
         for i, k in enumerate(self.kinds):
-            if k not in faults.KINDS:
-                raise ConfigError(f"{path}.kinds[{i}]", k, f"unknown fault kind; choose from {list(faults.KINDS)}")
+            if k not in names.KINDS:
+                raise ConfigError(f"{path}.kinds[{i}]", k, f"unknown fault kind; choose from {list(names.KINDS)}")
         if not self.kinds:
             raise ConfigError(f"{path}.kinds", self.kinds, "needs at least one fault kind")
         if any(b <= a for a, b in zip(self.levels, self.levels[1:])) or not self.levels:
@@ -600,7 +600,7 @@ class RobustnessConfig:
         top = max(self.levels)
         for k in self.kinds:
             try:
-                faults.scaled_config(self.nominal, k, top)
+                scaled_config(self.nominal, k, top)
             except ConfigError as exc:
                 raise ConfigError(f"{path}.levels", self.levels, f"level {top} x nominal {k} is out of range: {exc}") from None
 
@@ -814,3 +814,15 @@ def resolve_config(name_or_path: str | Path) -> Config:
     if p.suffix in (".yaml", ".yml") or p.exists():
         return load_config(p)
     return load_config(builtin_config_path(str(name_or_path)))
+
+
+def scaled_config(nominal: FaultsConfig, kind: str, level: float) -> FaultsConfig:
+    """The validated :class:`FaultsConfig` of fault ``kind`` at ``level`` times ``nominal``
+    (shape parameters such as the occlusion start from ``nominal``, other kinds off)."""
+    from covg_jax.names import KINDS, SHAPE_FIELDS
+
+    if kind not in KINDS:
+        raise ConfigError("robustness.kinds", kind, f"unknown fault kind; choose from {list(KINDS)}")
+    data = {f: getattr(nominal, f) for f in SHAPE_FIELDS}
+    data.update({f: float(level) * float(getattr(nominal, f)) for f in KINDS[kind]})
+    return build_dataclass(FaultsConfig, data, "faults")

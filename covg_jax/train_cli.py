@@ -23,11 +23,11 @@ def _peak_rss_mib() -> float:
 
 
 def _cmd_train(args) -> int:
-    from .checkpoint import CheckpointError
-    from .config import ConfigError
+    from covg_jax.learn.checkpoint import CheckpointError
+    from covg_jax.config import ConfigError
 
     try:
-        from . import train
+        from covg_jax.learn import train
 
         cfg, tc, raw = train.load_train_config(args.config)
         out = args.out or f"out/train_{__import__('pathlib').Path(args.config).stem}"
@@ -45,14 +45,15 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_export(args) -> int:
-    from .checkpoint import CheckpointError
-    from .config import ConfigError
+    from covg_jax.learn.checkpoint import CheckpointError
+    from covg_jax.config import ConfigError
 
     try:
-        from . import export
+        from covg_jax.bundle import BundleError
+        from covg_jax.learn.export import export_checkpoint
 
-        path = export.export_checkpoint(args.checkpoint, args.out, dtype=tuple(args.dtype), with_function=not args.no_function)
-    except (ConfigError, CheckpointError, export.BundleError) as exc:
+        path = export_checkpoint(args.checkpoint, args.out, dtype=tuple(args.dtype), with_function=not args.no_function)
+    except (ConfigError, CheckpointError, BundleError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     man = json.loads((path / "manifest.json").read_text())

@@ -38,8 +38,9 @@ def main() -> int:
 
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
-    from covg_jax import export, sim
-    from covg_jax.scene import scene_from_config
+    from covg_jax import export
+    from covg_jax.sim import episode as sim
+    from covg_jax.model.scene import scene_from_config
 
     man = export.read_manifest(args.bundle)
     dt = jnp.float64 if args.dtype == "float64" else jnp.float32

@@ -39,7 +39,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from covg_jax import qp  # noqa: E402
+from covg_jax.solvers import qp  # noqa: E402
 from covg_jax.config import resolve_config  # noqa: E402
 
 SETTINGS = {
@@ -94,13 +94,13 @@ PEERS = {"daqp": daqp_solve, "osqp": osqp_solve, "clarabel": clarabel_solve}
 
 def problems(args, cfg):
     if args.source == "closed_loop":
-        from covg_jax.qp_collect import closed_loop_qps
+        from covg_jax.studies.qp_collect import closed_loop_qps
 
         records = args.steps // args.every
         scenes = -(-args.problems // records)
         H, f, C, d, _ = closed_loop_qps(cfg, scenes=scenes, steps=args.steps, every=args.every, seed=args.seed)
         return tuple(a[: args.problems] for a in (H, f, C, d))
-    from covg_jax.qp_problems import random_mpc_problems
+    from covg_jax.studies.qp_problems import random_mpc_problems
 
     p = random_mpc_problems(cfg, args.problems, seed=args.seed + 7)
     return tuple(np.asarray(a) for a in (p.H, p.f, p.C, p.d))

@@ -21,9 +21,11 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from covg_jax import controller as ctl, controllers, qp, sim  # noqa: E402
+from covg_jax.control import controller as ctl, controllers
+from covg_jax.solvers import qp
+from covg_jax.sim import episode as sim  # noqa: E402
 from covg_jax.config import replace, resolve_config  # noqa: E402
-from covg_jax.scene import scene_from_config  # noqa: E402
+from covg_jax.model.scene import scene_from_config  # noqa: E402
 
 
 def median_ms(fn, args, repeats):

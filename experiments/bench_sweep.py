@@ -39,7 +39,8 @@ import yaml
 
 jax.config.update("jax_enable_x64", True)
 
-from covg_jax import controller as ctl, controllers, sim, sweep  # noqa: E402
+from covg_jax.control import controller as ctl, controllers
+from covg_jax.sim import episode as sim, sweep  # noqa: E402
 from covg_jax.config import replace, resolve_config  # noqa: E402
 
 

@@ -14,7 +14,7 @@ import argparse
 import json
 import resource
 
-from covg_jax import sweep
+from covg_jax.sim import sweep
 from covg_jax.config import replace, resolve_config
 
 

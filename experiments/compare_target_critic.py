@@ -18,7 +18,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from covg_jax import controller as ctl, train  # noqa: E402
+from covg_jax.control import controller as ctl
+from covg_jax.learn import train  # noqa: E402
 
 
 def main() -> int:

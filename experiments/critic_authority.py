@@ -34,9 +34,10 @@ def main() -> int:
     import jax
     import jax.numpy as jnp
 
-    from covg_jax import adp, controller as ctl, controllers, scoring, sim
+    from covg_jax.control import adp, controller as ctl, controllers
+    from covg_jax.sim import scoring, episode as sim
     from covg_jax.config import parse_yaml, replace, resolve_config
-    from covg_jax.sweep import make_scenes
+    from covg_jax.sim.sweep import make_scenes
 
     cfg = controllers.configure(resolve_config(args.config), "covg_mpc")
     for kv in args.set:

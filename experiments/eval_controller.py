@@ -21,7 +21,7 @@ import json
 import time
 from pathlib import Path
 
-from covg_jax import sweep
+from covg_jax.sim import sweep
 from covg_jax.config import replace, resolve_config
 
 SETS = {

@@ -30,9 +30,9 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from covg_jax import camera, kinematics as kin, lidar  # noqa: E402
+from covg_jax.model import camera, kinematics as kin, lidar  # noqa: E402
 from covg_jax.config import resolve_config  # noqa: E402
-from covg_jax.scene import desired_features, scene_from_config, target_offset, target_points_at  # noqa: E402
+from covg_jax.model.scene import desired_features, scene_from_config, target_offset, target_points_at  # noqa: E402
 
 
 def main() -> None:

@@ -182,8 +182,8 @@ def compare_runs(a: Path, b: Path) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from covg_jax import train
-    from covg_jax.checkpoint import Checkpointer
+    from covg_jax.learn import train
+    from covg_jax.learn.checkpoint import Checkpointer
 
     res: dict = {"stages": {}}
     _, tc = train.load_run_config(a)

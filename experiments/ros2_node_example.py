@@ -35,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from covg_jax.export import OnlineController  # noqa: E402
-from covg_jax.loop import LoopCore  # noqa: E402  (the ROS-free part, shared with `covg replay`)
+from covg_jax.deploy.loop import LoopCore  # noqa: E402  (the ROS-free part, shared with `covg replay`)
 
 
 def quaternion_yaw(q) -> float:
@@ -100,8 +100,8 @@ def dry_run(bundle: str, steps: int) -> int:
     import jax
     import jax.numpy as jnp
 
-    from covg_jax import sim
-    from covg_jax.scene import scene_from_config
+    from covg_jax.sim import episode as sim
+    from covg_jax.model.scene import scene_from_config
 
     core = LoopCore(OnlineController.load(bundle, dtype="float32"))
     cfg = core.ctl.cfg

@@ -58,9 +58,11 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from covg_jax import adp, export, sim
+    from covg_jax.control import adp
+    from covg_jax import export
+    from covg_jax.sim import episode as sim
     from covg_jax.config import replace
-    from covg_jax.scene import scene_from_config
+    from covg_jax.model.scene import scene_from_config
 
     man = export.read_manifest(args.bundle)
     dt_ = jnp.dtype(args.dtype)

@@ -43,7 +43,7 @@ def episodes(cfg, params, scenes, keys, steps, chunk):
     import jax
     import jax.numpy as jnp
 
-    from covg_jax import sim
+    from covg_jax.sim import episode as sim
 
     def one(sk):
         traj, m = sim.rollout(cfg, params, sk[0], sk[1], steps)
@@ -94,8 +94,9 @@ def main() -> int:
     import jax
     import jax.numpy as jnp
 
-    from covg_jax import controller as ctl, export
-    from covg_jax.sweep import make_scenes
+    from covg_jax.control import controller as ctl
+    from covg_jax import export
+    from covg_jax.sim.sweep import make_scenes
 
     t0 = time.perf_counter()
     man, cfg, trained = export.load_bundle(args.bundle, jnp.float32)

@@ -10,7 +10,8 @@ os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_p
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from covg_jax import controller as ctl, controllers, sim, sweep  # noqa: E402
+from covg_jax.control import controller as ctl, controllers
+from covg_jax.sim import episode as sim, sweep  # noqa: E402
 from covg_jax.config import replace, resolve_config  # noqa: E402
 
 

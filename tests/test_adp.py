@@ -10,27 +10,8 @@ import scipy.linalg as sl
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
-from covg_jax.adp import (
-    CriticParams,
-    RBFParams,
-    TDSettings,
-    Transition,
-    critic_from_matrices,
-    default_rbf_params,
-    init_critic,
-    log_eig_condition_bound,
-    margins,
-    p_risk,
-    p_safe,
-    p_track,
-    project_critic,
-    risk_factor,
-    td_error,
-    td_loss,
-    td_update,
-    value,
-)
-from covg_jax.spd import condition_number, is_spd
+from covg_jax.control.adp import CriticParams, RBFParams, TDSettings, Transition, critic_from_matrices, default_rbf_params, init_critic, log_eig_condition_bound, margins, p_risk, p_safe, p_track, project_critic, risk_factor, td_error, td_loss, td_update, value
+from covg_jax.control.spd import condition_number, is_spd
 
 RNG = np.random.default_rng(1)
 W, H, B = 640.0, 480.0, 100.0

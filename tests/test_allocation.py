@@ -5,7 +5,8 @@ import numpy as np
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 
-from covg_jax import allocation, camera
+from covg_jax.control import allocation
+from covg_jax.model import camera
 
 mats = arrays(np.float64, (8, 2), elements=st.floats(-3, 3, allow_nan=False))
 weights = arrays(np.float64, (8,), elements=st.floats(0.05, 20.0))

@@ -11,9 +11,13 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from covg_jax import bag, cli, controller as ctl, export, kinematics as kin, sim
+from covg_jax import bag, cli, export
+from covg_jax.deploy import replay
+from covg_jax.control import controller as ctl
+from covg_jax.model import kinematics as kin
+from covg_jax.sim import episode as sim
 from covg_jax.config import resolve_config
-from covg_jax.scene import scene_from_config
+from covg_jax.model.scene import scene_from_config
 
 CFG = resolve_config("paper_sim")
 STEPS = 60
@@ -80,14 +84,14 @@ def test_replay_reproduces_the_recorded_commands(recorded, controller, tmp_path)
     data = bag.read_bag(root / "episode")
     assert data.truncated is None
     np.testing.assert_allclose(data.custom["s_star"], np.asarray(_episode()[1].s_star))
-    res = bag.replay(data, controller)
+    res = replay.replay(data, controller)
     assert len(res.t_s) == STEPS
     ok = np.asarray([lv == "ok" for lv in res.level])
     assert ok.sum() >= STEPS - 2, res.reasons
     np.testing.assert_array_equal(res.u_recorded, np.asarray(traj.u))
     assert np.max(np.abs(res.u - np.asarray(traj.u))[ok]) <= 1e-6
     assert np.max(np.abs(np.asarray(traj.u))) > 1e-2  # the episode moves
-    summary = bag.write_replay(tmp_path / "out", data, res, controller)
+    summary = replay.write_replay(tmp_path / "out", data, res, controller)
     assert summary["max_abs_u_diff_vs_bag_ok_ticks"] <= 1e-6
     for f in ("commands.csv", "replay.json", "error.png", "commands.png"):
         assert (tmp_path / "out" / f).exists()
@@ -159,8 +163,8 @@ def test_a_cut_bag_replays_up_to_the_cut(recorded, controller, tmp_path):
     assert d.truncated is not None
     n = len(d.series["features"].t_ns)
     assert 0 < n < STEPS
-    res = bag.replay(d, controller)
-    full = bag.replay(bag.read_bag(src), controller)
+    res = replay.replay(d, controller)
+    full = replay.replay(bag.read_bag(src), controller)
     k = len(res.t_s)
     assert 0 < k <= STEPS
     np.testing.assert_allclose(res.u[: n - 1], full.u[: n - 1], atol=1e-12)  # the same commands before the cut
@@ -189,7 +193,7 @@ def test_fuzzed_bags_never_fail_other_than_with_a_bag_error(recorded, controller
     except bag.BagError as e:
         assert "\n" not in str(e) and str(d) in str(e)
         return
-    res = bag.replay(got, controller)
+    res = replay.replay(got, controller)
     assert np.all(np.isfinite(res.u))
     lim = kin.Limits.from_config(CFG.robot, jnp.float64)
     assert np.all(res.u <= np.asarray(lim.u_max) + 1e-9) and np.all(res.u >= np.asarray(lim.u_min) - 1e-9)

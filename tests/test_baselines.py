@@ -5,12 +5,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import camera, controllers, lidar, sim
-from covg_jax import controller as ctl
-from covg_jax import kinematics as kin
-from covg_jax.baselines import common, ibvs, mpc_hc, ppc
+from covg_jax.model import camera, lidar
+from covg_jax.control import controllers
+from covg_jax.sim import episode as sim
+from covg_jax.control import controller as ctl
+from covg_jax.model import kinematics as kin
+from covg_jax.control.baselines import common, ibvs, mpc_hc, ppc
 from covg_jax.config import replace, resolve_config
-from covg_jax.scene import scene_from_config
+from covg_jax.model.scene import scene_from_config
 
 CFG = resolve_config("paper_sim")
 K = camera.Intrinsics.from_config(CFG.camera, jnp.float64)

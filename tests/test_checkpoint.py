@@ -10,7 +10,7 @@ import numpy as np
 import optax
 import pytest
 
-from covg_jax.checkpoint import CheckpointError, Checkpointer, CheckpointWarning
+from covg_jax.learn.checkpoint import CheckpointError, Checkpointer, CheckpointWarning
 
 
 def _state(v: float):

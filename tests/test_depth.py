@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from covg_jax import camera, depth, kinematics as kin
+from covg_jax.model import camera, depth, kinematics as kin
 from covg_jax.config import DepthConfig, resolve_config
-from covg_jax.scene import scene_from_config
+from covg_jax.model.scene import scene_from_config
 
 CFG = resolve_config("paper_sim")
 K = camera.Intrinsics.from_config(CFG.camera, jnp.float64)
@@ -20,7 +20,7 @@ def _run(u_of_t, steps=400, dt=0.02, dcfg=DepthConfig(z_init=4.0, z_min=0.2, z_m
     P = scene.target_points
     # start 3 m from the target, looking at it
     state0 = jnp.array([8.5, 5.0, jnp.pi, 0.0, 0.0])
-    from covg_jax.scene import point_gimbal
+    from covg_jax.model.scene import point_gimbal
 
     state0 = point_gimbal(CFG, state0, P)
 

@@ -11,9 +11,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import controller as ctl, export, lidar, sim
+from covg_jax.control import controller as ctl
+from covg_jax import export
+from covg_jax.model import lidar
+from covg_jax.sim import episode as sim
 from covg_jax.config import replace, resolve_config
-from covg_jax.scene import scene_from_config
+from covg_jax.model.scene import scene_from_config
 
 CFG = replace(resolve_config("paper_sim"), **{"lidar.num_beams": 31, "controller.horizon": 4})
 
@@ -126,7 +129,7 @@ def test_committed_bundle_loads_for_paper_sim():
         pytest.skip("no committed bundle")
     # the committed bundle is trained for the default covg_mpc (docs/training.md); paper A's method as
     # printed (a different guidance, so a different config) gets the untrained defaults
-    from covg_jax import controllers
+    from covg_jax.control import controllers
 
     p = export.default_params(controllers.configure(cfg, "covg_mpc"), jnp.float32)
     assert p is not None

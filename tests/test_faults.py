@@ -14,13 +14,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import camera, cli, controllers, faults, sim, sweep
-from covg_jax import controller as ctl
-from covg_jax import kinematics as kin
-from covg_jax.baselines import common, ibvs
+from covg_jax.model import camera
+from covg_jax import cli
+from covg_jax.control import controllers
+from covg_jax.sim import faults, episode as sim, sweep
+from covg_jax.control import controller as ctl
+from covg_jax.model import kinematics as kin
+from covg_jax.control.baselines import common, ibvs
 from covg_jax.config import ConfigError, FaultsConfig, replace, resolve_config
-from covg_jax.reproduce import RANDOM_OVERRIDES
-from covg_jax.scene import scene_from_config
+from covg_jax.studies.reproduce import RANDOM_OVERRIDES
+from covg_jax.model.scene import scene_from_config
 
 F64 = jnp.float64
 BASE = replace(resolve_config("paper_sim"), **RANDOM_OVERRIDES)
@@ -295,7 +298,7 @@ def test_unknown_faults_key_is_named():
 # covg robustness, end to end on a tiny grid
 # --------------------------------------------------------------------------------------------
 def test_robustness_inputs_are_paired():
-    from covg_jax import robustness
+    from covg_jax.studies import robustness
 
     rc = replace(BASE, **{"robustness.scenes": 3, "robustness.kinds": ["intrinsics", "combined"], "robustness.levels": [0.0, 1.0, 2.0]}).robustness
     cl = robustness.cells(rc.kinds, rc.levels)

@@ -33,7 +33,8 @@ import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
-from covg_jax import controller as ctl, export
+from covg_jax.control import controller as ctl
+from covg_jax import export
 from covg_jax.config import replace, resolve_config
 from covg_jax.export import BundleError, config_hash
 

@@ -28,7 +28,8 @@ import pytest
 import yaml
 from hypothesis import example, given, strategies as st
 
-from covg_jax import config as C, train
+from covg_jax import config as C
+from covg_jax.learn import train
 from covg_jax.config import Config, ConfigError, config_from_dict, config_to_dict, load_config, replace, resolve_config
 
 ROOT = Path(__file__).resolve().parent.parent

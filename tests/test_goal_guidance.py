@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from covg_jax import camera, controller as ctl, goal, guidance, kinematics as kin, lidar, sim, sweep
+from covg_jax.model import camera, kinematics as kin, lidar
+from covg_jax.control import controller as ctl, goal, guidance
+from covg_jax.sim import episode as sim, sweep
 from covg_jax.config import replace, resolve_config
-from covg_jax.scene import box_vertices, pad_polygon, point_gimbal, scene_from_config
+from covg_jax.model.scene import box_vertices, pad_polygon, point_gimbal, scene_from_config
 
 CFG = resolve_config("paper_sim")
 K = camera.Intrinsics.from_config(CFG.camera, jnp.float64)

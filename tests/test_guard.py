@@ -10,9 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import controller as ctl, export, guard, sim
+from covg_jax.control import controller as ctl
+from covg_jax import export
+from covg_jax.deploy import guard
+from covg_jax.sim import episode as sim
 from covg_jax.config import load_config
-from covg_jax.scene import scene_from_config
+from covg_jax.model.scene import scene_from_config
 
 CFG = load_config("configs/paper_sim.yaml")
 R = CFG.robot
@@ -444,7 +447,8 @@ def test_every_reason_is_documented():
 
 def test_search_azimuth_matches_the_camera_model():
     """guard.target_azimuth (numpy) equals vicg.target_azimuth on kinematics.camera_pose (eq. 35)."""
-    from covg_jax import camera, kinematics as kin, vicg
+    from covg_jax.model import camera, kinematics as kin
+    from covg_jax.control import vicg
 
     rng = np.random.default_rng(0)
     K = camera.Intrinsics.from_config(CFG.camera, jnp.float64)

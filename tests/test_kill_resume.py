@@ -21,8 +21,8 @@ import jax
 import numpy as np
 import pytest
 
-from covg_jax import train
-from covg_jax.checkpoint import Checkpointer
+from covg_jax.learn import train
+from covg_jax.learn.checkpoint import Checkpointer
 
 ROOT = Path(__file__).resolve().parent.parent
 

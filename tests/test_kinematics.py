@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from covg_jax import camera, kinematics as kin
+from covg_jax.model import camera, kinematics as kin
 
 K = camera.Intrinsics(*(jnp.asarray(v, jnp.float64) for v in (320.0, 300.0, 320.0, 240.0, 640.0, 480.0)))
 GEOM = kin.Geometry(

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import config, lidar, scene
+from covg_jax import config
+from covg_jax.model import lidar, scene
 
 CFG = config.resolve_config("paper_sim")
 R_F = CFG.robot.safety_radius  # 0.45

@@ -10,9 +10,13 @@ import clarabel
 import pytest
 import scipy.sparse as sp
 
-from covg_jax import controller as ctl, kinematics as kin, mpc, qp, qp_problems, sim
+from covg_jax.control import controller as ctl, mpc
+from covg_jax.model import kinematics as kin
+from covg_jax.solvers import qp
+from covg_jax.studies import qp_problems
+from covg_jax.sim import episode as sim
 from covg_jax.config import replace, resolve_config
-from covg_jax.scene_sampler import sample_scenes
+from covg_jax.sim.scene_sampler import sample_scenes
 
 CFG = replace(resolve_config("paper_sim"), **{"lidar.num_beams": 91})
 DT = jnp.float64

@@ -11,7 +11,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.optimize import minimize
 
-from covg_jax import qp
+from covg_jax.solvers import qp
 from covg_jax.nmpc import cli, closed_loop as cl, ibvs, model, nmpc
 from covg_jax.nmpc.config import load_paper_b, replace
 

@@ -4,7 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import camera, validate
+from covg_jax.model import camera
+from covg_jax import validate
 
 K = camera.Intrinsics(*(jnp.asarray(v, jnp.float64) for v in (400.0, 400.0, 320.0, 240.0, 640.0, 480.0)))
 

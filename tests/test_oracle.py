@@ -7,11 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import controller as ctl
-from covg_jax import lidar, planning, sim
-from covg_jax.baselines import oracle
+from covg_jax.control import controller as ctl
+from covg_jax.model import lidar
+from covg_jax.control import planning
+from covg_jax.sim import episode as sim
+from covg_jax.control.baselines import oracle
 from covg_jax.config import replace, resolve_config
-from covg_jax.scene import box_vertices, pad_polygon, point_gimbal, scene_from_config
+from covg_jax.model.scene import box_vertices, pad_polygon, point_gimbal, scene_from_config
 
 CFG = resolve_config("paper_sim")
 DT = jnp.float32

@@ -7,7 +7,7 @@ import numpy as np
 import scipy.sparse as sp
 from hypothesis import given, settings, strategies as st
 
-from covg_jax import qp
+from covg_jax.solvers import qp
 
 TIGHT = qp.QPSettings(max_iter=45, tol=1e-13)
 

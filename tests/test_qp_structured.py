@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from covg_jax import qp, qp_active_set
+from covg_jax.solvers import qp, qp_active_set
 
 AS = qp.QPSettings(backend="active_set")
 
@@ -267,7 +267,7 @@ def test_host_callback_backends_agree(backend):
 
 
 def test_config_accepts_backend():
-    from covg_jax import controller as ctl
+    from covg_jax.control import controller as ctl
     from covg_jax.config import replace, resolve_config
 
     cfg = replace(resolve_config("paper_sim"), **{"controller.qp.backend": "active_set"})
@@ -281,7 +281,7 @@ def test_config_accepts_backend():
 @functools.lru_cache(maxsize=None)
 def closed_loop_batch(dtype_name):
     from covg_jax.config import resolve_config
-    from covg_jax.qp_collect import closed_loop_qps
+    from covg_jax.studies.qp_collect import closed_loop_qps
 
     return closed_loop_qps(resolve_config("paper_sim"), scenes=50, steps=200, every=10, seed=11, dtype=getattr(jnp, dtype_name))
 

@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import scoring, sim
-from covg_jax.baselines import common
+from covg_jax.sim import scoring, episode as sim
+from covg_jax.control.baselines import common
 from covg_jax.config import replace, resolve_config
-from covg_jax.scene import point_gimbal, scene_from_config
+from covg_jax.model.scene import point_gimbal, scene_from_config
 
 CFG = replace(resolve_config("paper_sim"), **{"lidar.num_beams": 61})
 EMPTY = scene_from_config(CFG).replace(circle_mask=jnp.zeros(8, bool), polygon_mask=jnp.zeros(8, bool))
@@ -48,7 +48,7 @@ def goal_xy():
 
 
 def with_box(scene, center, size, yaw=0.0):
-    from covg_jax.scene import box_vertices, pad_polygon
+    from covg_jax.model.scene import box_vertices, pad_polygon
 
     poly = jnp.asarray(pad_polygon(box_vertices(center, size, yaw), CFG.scene.max_vertices), jnp.float32)
     return scene.replace(polygons=scene.polygons.at[0].set(poly), polygon_mask=scene.polygon_mask.at[0].set(True))
@@ -150,7 +150,7 @@ def test_worst_indices_failures_first():
 
 @pytest.mark.parametrize("name", ["oracle"])
 def test_oracle_spl_is_one_on_a_straight_free_scene(name):
-    from covg_jax import controller as ctl
+    from covg_jax.control import controller as ctl
 
     cfg = CFG
     sc = facing(EMPTY, goal_xy() + np.array([2.0, 0.0]), np.pi)

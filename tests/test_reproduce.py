@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from covg_jax import reproduce
+from covg_jax.studies import reproduce
 from covg_jax.config import resolve_config
 
 

@@ -5,8 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import camera, config, kinematics as kin, lidar, scene
-from covg_jax.scene_sampler import sample_scenes
+from covg_jax.model import camera, kinematics as kin, lidar, scene
+from covg_jax import config
+from covg_jax.sim.scene_sampler import sample_scenes
 
 CFG = config.resolve_config("paper_sim")
 RC = CFG.scene.random

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import controller as ctl, controllers, sim, sweep
+from covg_jax.control import controller as ctl, controllers
+from covg_jax.sim import episode as sim, sweep
 from covg_jax.config import ConfigError, replace, resolve_config
 
 # 60 steps of 0.05 s: segments of 20 steps (1.0 s) divide the episode, 7 steps (0.35 s) leave a
@@ -83,7 +84,7 @@ def test_segment_length_changes_nothing_and_finished_chunks_stop(tmp_path):
 @pytest.mark.slow
 def test_segments_with_faults_are_identical():
     """A faulted chunk (delay buffer in the carry, actuator keys by global step, taught s*)."""
-    from covg_jax import faults
+    from covg_jax.sim import faults
 
     cfg = controllers.configure(BASE, "ibvs")
     scenes = sweep.make_scenes(cfg, 4, 3, fixed=False)

@@ -7,15 +7,7 @@ import pytest
 import scipy.linalg as sl
 from hypothesis import given, settings, strategies as st
 
-from covg_jax.spd import (
-    clamp_log_eigs,
-    condition_number,
-    eigh_sym,
-    expm_sym,
-    is_spd,
-    logm_spd,
-    sym,
-)
+from covg_jax.control.spd import clamp_log_eigs, condition_number, eigh_sym, expm_sym, is_spd, logm_spd, sym
 
 RNG = np.random.default_rng(0)
 

@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import controller as ctl, controllers, sim, sweep
+from covg_jax.control import controller as ctl, controllers
+from covg_jax.sim import episode as sim, sweep
 from covg_jax.config import replace, resolve_config
 
 CFG = replace(resolve_config("paper_sim"), **{"sim.steps": 30, "sim.chunk_size": 3, "lidar.num_beams": 61})
@@ -122,7 +123,7 @@ def test_same_seed_same_csv_different_seed_different_scenes(tmp_path):
 # slow: three sweeps, one interrupted in the middle (~85 s on 2 cores)
 @pytest.mark.slow
 def test_interrupted_sweep_leaves_previous_outputs_or_none(tmp_path, monkeypatch):
-    from covg_jax import plots
+    from covg_jax.sim import plots
 
     out = tmp_path / "sweep"
 

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import camera, kinematics as kin, mpc
+from covg_jax.model import camera, kinematics as kin
+from covg_jax.control import mpc
 from covg_jax.config import resolve_config
 
 CFG = resolve_config("hardware")
@@ -91,7 +92,7 @@ def test_assembled_tracking_residual_includes_the_drift():
 def test_target_centroid_is_fixed_under_rotation_about_it():
     """D8: turning the viewing pose q about the vertical through the target centroid moves the goal
     [gx, gy] by ~ the viewing distance times the angle, the centroid the velocity comes from not at all."""
-    from covg_jax import goal
+    from covg_jax.control import goal
 
     s_star = jnp.asarray([282.0, 142.0, 358.0, 142.0, 358.0, 218.0, 282.0, 218.0], DT)
     cP = goal.target_in_desired_camera(K, s_star, jnp.full((4,), 1.8, DT))
@@ -110,7 +111,8 @@ def test_goal_velocity_estimate_follows_a_translating_target():
     """The controller's goal velocity (StepInfo.goal_v) converges to a noise-free marker's velocity."""
     import dataclasses
 
-    from covg_jax import controller as ctl, sim, sweep
+    from covg_jax.control import controller as ctl
+    from covg_jax.sim import episode as sim, sweep
     from covg_jax.config import replace
 
     cfg = replace(CFG, **{"sim.pixel_noise_std": 0.0, "lidar.range_noise_std": 0.0, "sim.steps": 150})

@@ -11,8 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax import adp, controller as ctl, spd, train, train_cli
-from covg_jax.checkpoint import CheckpointError
+from covg_jax.control import adp, controller as ctl, spd
+from covg_jax.learn import train
+from covg_jax import train_cli
+from covg_jax.learn.checkpoint import CheckpointError
 from covg_jax.config import ConfigError
 
 TINY = Path(__file__).resolve().parent.parent / "configs" / "train_tiny.yaml"

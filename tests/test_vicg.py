@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from covg_jax import vicg
+from covg_jax.control import vicg
 from covg_jax.config import VICGConfig
 
 CFG = VICGConfig()

@@ -11,14 +11,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .config import load_paper_b
+from covg_jax.nmpc.config import load_paper_b
 
 
 def _cmd_iss_bound(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from . import iss
+    from covg_jax.nmpc import iss
 
     cfg = load_paper_b(args.config)
     rep = iss.bound_report(cfg, numerical=True, vertex=True)
@@ -43,6 +43,6 @@ def reproduce(out: Path, quick: bool = False, runs: int | None = None, config: s
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from . import experiment
+    from covg_jax.nmpc import experiment
 
     return experiment.reproduce(load_paper_b(config), Path(out), quick=quick, runs=runs)

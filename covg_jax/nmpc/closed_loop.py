@@ -8,9 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from . import nmpc
-from .model import (CameraState, model_depths, move_camera, observe, project, rot_to_rpy, rotvec_to_rot,
-                    sample_directions, scale_twist_disturbance, sim_step, target_points)
+from covg_jax.nmpc import nmpc
+from covg_jax.nmpc.model import CameraState, model_depths, move_camera, observe, project, rot_to_rpy, rotvec_to_rot, sample_directions, scale_twist_disturbance, sim_step, target_points
 
 
 # ------------------------------------------------------------------------------------------------

@@ -19,10 +19,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import closed_loop as cl
-from . import ibvs, iss, nmpc
-from .config import PaperBConfig, replace
-from .model import sample_directions
+from covg_jax.nmpc import closed_loop as cl
+from covg_jax.nmpc import ibvs, iss, nmpc
+from covg_jax.nmpc.config import PaperBConfig, replace
+from covg_jax.nmpc.model import sample_directions
 
 
 def _np(x):

@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .model import interaction, model_depths, observe, sim_step
+from covg_jax.nmpc.model import interaction, model_depths, observe, sim_step
 
 
 def ibvs_twist(s, z_model, s_star, lam, gain, v_max):

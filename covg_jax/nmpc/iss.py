@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .model import euler_step
+from covg_jax.nmpc.model import euler_step
 
 
 # ------------------------------------------------------------------------------------------------

@@ -25,9 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from covg_jax import qp
+from covg_jax.solvers import qp
 
-from .model import rollout
+from covg_jax.nmpc.model import rollout
 
 Array = jax.Array
 
@@ -74,7 +74,7 @@ class NMPCInfo:
 def make_params(cfg, margins=None, dtype=jnp.float64) -> NMPCParams:
     """NMPCParams from a PaperBConfig; `margins` (N-1,) defaults to Lemma 2's (eq. B13) with the
     configured tightening C_f and design disturbance bound."""
-    from . import iss
+    from covg_jax.nmpc import iss
 
     m, lim, nm = cfg.model, cfg.limits, cfg.nmpc
     N = nm.horizon
@@ -112,7 +112,7 @@ def tightening_margins(cfg, case: str | None = None) -> np.ndarray:
     """Lemma 2 margins (eq. B13) with the C_f selected by ``nmpc.tightening_cf`` and the design
     bound ``nmpc.tightening_xi``; "numerical" uses the exact vertex maximum of |df/ds| for the case
     (default: the Monte-Carlo z model)."""
-    from . import iss
+    from covg_jax.nmpc import iss
 
     nm = cfg.nmpc
     N = nm.horizon

@@ -1,0 +1,427 @@
+"""The CoVG-MPC step (paper A section III): sense -> learn -> guide -> plan -> act.
+
+    u, state', info = step(params, state, obs)
+
+* ``params`` (:class:`ControllerParams`) are the learnable parameters: the RBF risk map (eq. 44)
+  and the initial critic (eq. 45-46). They are what training, checkpoints and export handle.
+* ``state`` (:class:`ControllerState`) is everything that evolves online: the critic adapted by TD
+  (initialised from ``params``), the VICG filter state (eq. 35), the depth estimate, the last
+  applied input, the previous plan (warm start and fallback), the previous transition for TD.
+* ``obs`` (:class:`Observation`) is what the robot senses: pixels with a visibility mask, the
+  lidar scan and the odometry/encoder state [x, y, theta, psi, phi].
+
+Order within one call (the paper's sense-plan-act-learn loop; the learning on the transition
+k-1 -> k is done as soon as e_k is observed, which is the same sequence):
+
+1. sanitise the observation (non-finite pixels -> not visible, non-finite beams -> no hit);
+2. update the depth estimate from (s_{k-1}, s_k) and the last applied input (section II.A);
+3. margins m_k (eq. 43) -> kappa_k (eq. 44);
+4. TD update of (P_risk, P_safe) on (e_{k-1}, kappa_{k-1}, c_{k-1}, e_k, kappa_k) (eq. 47);
+5. VICG heading reference theta_ref (eq. 26-36);
+6. assemble and solve the QP (eq. 37-42) with P_track(kappa_k) (eq. 46);
+7. apply the first input (saturated), or the fallback when the solve failed.
+
+Fallback (status ``fallback``): when the QP status is not usable (infeasible-looking or
+non-finite, or the observation is unusable), the next input of the previous plan is used once if
+that plan came from a good solve; otherwise the base stops (v = omega = 0) while the gimbal keeps
+tracking with the posture-priority gimbal rate u_g* of eq. 19. Either is saturated to the rate
+and box limits. The TD stage cost c_k (eq. 47) is the MPC stage cost on the realised step:
+e~^T W e~ + u^T R u + beta wrap(theta - theta_ref)^2 (e~ = e / pixel_scale).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax import Array
+
+from covg_jax.control import adp, allocation, goal, guidance, mpc, vicg
+from covg_jax.model import camera, depth, kinematics as kin, lidar
+from covg_jax.solvers import qp
+from covg_jax.config import Config
+
+# status bits of info.flags
+FLAG_QP_FAILED = 1
+FLAG_FALLBACK = 2
+FLAG_BAD_PIXELS = 4
+FLAG_BAD_LIDAR = 8
+FLAG_BAD_STATE = 16
+FLAG_NO_FEATURES = 32
+
+
+@struct.dataclass
+class Observation:
+    s: Array  # (8,) pixels
+    visible: Array  # (4,) bool
+    lidar: lidar.LidarScan
+    state: Array  # (5,) odometry + gimbal encoders
+
+
+@struct.dataclass
+class ControllerParams:
+    rbf: adp.RBFParams
+    critic: adp.CriticParams  # initial critic (pretrained or P = p_init I)
+
+
+@struct.dataclass
+class ControllerState:
+    critic: adp.CriticParams
+    delta_filtered: Array  # VICG filter (eq. 35)
+    depth: depth.DepthEstimate
+    u_last: Array  # (4,)
+    plan: Array  # (H, 4) last plan
+    plan_ok: Array  # bool
+    s_prev: Array  # (8,)
+    visible_prev: Array  # (4,)
+    state_prev: Array  # (5,)
+    e_prev: Array  # (8,) scaled error at k-1
+    kappa_prev: Array
+    cost_prev: Array
+    has_prev: Array  # bool
+    step: Array  # int32
+    goal_q: Array  # (4,) vision goal estimate (goal.py), virtual state [gx, gy, yaw, phi]
+    goal_have: Array  # bool: goal_q holds an accepted estimate
+    guide_choice: Array  # the guidance's last chosen world heading (hysteresis, guidance.py)
+    goal_v: Array  # (2,) low-pass world velocity of the virtual goal (moving targets)
+
+
+@struct.dataclass
+class StepInfo:
+    qp_status: Array
+    qp_iterations: Array
+    qp_violation: Array
+    fallback: Array
+    flags: Array
+    kappa: Array
+    margins: Array
+    theta_ref: Array
+    delta_oa: Array
+    f_net: Array
+    d_min: Array
+    m_c: Array
+    td_delta: Array
+    depth: Array
+    stage_cost: Array
+    plan: Array
+    v_ref: Array  # speed reference of the guidance (0 for VICG and the baselines)
+    goal_xy: Array  # (2,) the base goal the controller steers to (NaN where it has none)
+    goal_v: Array  # (2,) the goal's estimated world velocity (m/s; 0 for VICG and the baselines)
+
+
+def init_params(cfg: Config, dtype=jnp.float32) -> ControllerParams:
+    a = cfg.controller.adp
+    return ControllerParams(
+        rbf=adp.default_rbf_params(a.num_centres, dtype=dtype),
+        critic=adp.init_critic(8, a.p_init, dtype=dtype),
+    )
+
+
+def init_state(cfg: Config, params: ControllerParams, obs: Observation | None = None, dtype=jnp.float32) -> ControllerState:
+    Hh = cfg.controller.horizon
+    s0 = obs.s if obs is not None else jnp.zeros(8, dtype)
+    vis0 = obs.visible if obs is not None else jnp.zeros(4, bool)
+    x0 = obs.state if obs is not None else jnp.zeros(5, dtype)
+    return ControllerState(
+        critic=params.critic,
+        delta_filtered=jnp.zeros((), dtype),
+        depth=depth.init_depth(cfg.controller.depth, 4, dtype),
+        u_last=jnp.zeros(4, dtype),
+        plan=jnp.zeros((Hh, 4), dtype),
+        plan_ok=jnp.asarray(False),
+        s_prev=jnp.where(jnp.isfinite(s0), s0, 0.0).astype(dtype),
+        visible_prev=vis0 & jnp.all(jnp.isfinite(s0.reshape(4, 2)), axis=1),
+        state_prev=jnp.where(jnp.isfinite(x0), x0, 0.0).astype(dtype),
+        e_prev=jnp.zeros(8, dtype),
+        kappa_prev=jnp.ones((), dtype),
+        cost_prev=jnp.zeros((), dtype),
+        has_prev=jnp.asarray(False),
+        step=jnp.zeros((), jnp.int32),
+        goal_q=jnp.zeros(4, dtype),
+        goal_have=jnp.asarray(False),
+        guide_choice=jnp.zeros((), dtype),
+        goal_v=jnp.zeros(2, dtype),
+    )
+
+
+def qp_settings(cfg: Config, dtype=jnp.float64) -> qp.QPSettings:
+    """QP settings from the config (``qp.max_iter_float32`` iterations in float32); the tolerance is
+    floored at 1e3 eps of ``dtype`` and the
+    violation tolerance (rows are in scaled units: pixels / pixel_scale, m, m/s, rad) at 1e-6 in
+    float64 and 1e-3 in float32."""
+    q = cfg.controller.qp
+    eps = float(jnp.finfo(dtype).eps)
+    tol = max(q.tol, 1e3 * eps)
+    f32 = eps > 1e-10
+    return qp.QPSettings(
+        backend=q.backend, max_iter=q.max_iter_float32 if f32 else q.max_iter, tol=tol, violation_tol=1e-6 if eps < 1e-10 else 1e-3, loop=q.loop
+    )
+
+
+def td_settings(cfg: Config) -> adp.TDSettings:
+    a = cfg.controller.adp
+    return adp.TDSettings(alpha_td=a.alpha_td, gamma=a.gamma, e_scale=1.0)
+
+
+def beam_spacing(cfg: Config) -> float:
+    n = cfg.lidar.num_beams
+    return math.radians(cfg.lidar.fov_deg) / max(n - 1, 1)
+
+
+@struct.dataclass
+class Prepared:
+    """Everything a step computes before the QP solve (sense, learn, guide, assemble)."""
+
+    x: Array
+    s: Array
+    visible: Array
+    any_visible: Array
+    state_ok: Array
+    finite_px: Array
+    lidar_bad: Array
+    depth: depth.DepthEstimate
+    A0: Array
+    clearance: lidar.Clearance
+    margins: Array
+    kappa: Array
+    e: Array
+    critic: adp.CriticParams
+    td_delta: Array
+    guidance: vicg.VICGOutput
+    U_bar: Array
+    problem: mpc.QPProblem
+    goal: goal.GoalEstimate
+    guide: guidance.GuidanceOutput
+    goal_xy: Array
+    goal_v: Array
+
+
+def planning_radii(cfg: Config) -> tuple[float, float]:
+    """(r_plan, corridor half-width) the controller plans with. D7 (docs/controller.md): the default
+    controller keeps a margin of ``guidance.noise_sigmas`` lidar range-noise sigmas on r_f and a
+    corridor at least r_plan wide; paper A as printed (VICG mode) uses r_f and the configured width."""
+    r_f, half = cfg.robot.safety_radius, cfg.lidar.corridor_half_width
+    if cfg.controller.guidance.mode != "goal":
+        return r_f, half
+    r_plan = r_f + cfg.controller.guidance.noise_sigmas * cfg.lidar.range_noise_std
+    return r_plan, max(half, r_plan)
+
+
+def prepare(
+    cfg: Config,
+    params: ControllerParams,
+    cstate: ControllerState,
+    obs: Observation,
+    s_star: Array,
+    Z_star: Array | None = None,
+) -> Prepared:
+    """Steps 1-5 of the loop and the QP assembly of step 6 (see the module docstring)."""
+    c = cfg.controller
+    dt = cfg.sim.dt
+    dtype = obs.s.dtype
+    K = camera.Intrinsics.from_config(cfg.camera, dtype)
+    geom = kin.Geometry.from_config(cfg.robot, dtype)
+    limits = kin.Limits.from_config(cfg.robot, dtype)
+    ps = c.pixel_scale
+    # 1. sanitise
+    uv = obs.s.reshape(4, 2)
+    finite_px = jnp.all(jnp.isfinite(uv), axis=1)
+    visible = obs.visible & finite_px
+    s = jnp.where(jnp.repeat(finite_px, 2), obs.s, jnp.where(jnp.isfinite(cstate.s_prev), cstate.s_prev, 0.0))
+    state_ok = jnp.all(jnp.isfinite(obs.state))
+    x = jnp.where(state_ok, obs.state, cstate.state_prev)
+    scan = lidar.sanitize_scan(obs.lidar, cfg.lidar.max_range)
+    lidar_bad = jnp.any(~jnp.isfinite(obs.lidar.ranges)) | jnp.any(~jnp.isfinite(obs.lidar.points))
+    any_visible = jnp.any(visible)
+
+    # 2. depth (trapezoid twist over the last sample, eq. 6)
+    twist = 0.5 * (kin.camera_jacobian(cstate.state_prev, geom) + kin.camera_jacobian(x, geom)) @ cstate.u_last
+    est = jax.lax.cond(
+        cstate.has_prev,
+        lambda: depth.update_depth(cstate.depth, c.depth, K, cstate.s_prev, s, twist, dt, visible & cstate.visible_prev),
+        lambda: cstate.depth,
+    )
+    Z = est.Z
+
+    # 3. margins and risk factor
+    A0 = kin.feature_jacobian(K, x, geom, s, Z)
+    r_plan, half_width = planning_radii(cfg)
+    clr = lidar.clearances(scan, r_plan, half_width, cfg.lidar.max_range)
+    m = adp.margins(s, K.width, K.height, cfg.camera.border_px, A0[:, 2:], cstate.u_last, limits.u_min, limits.u_max, clr.d_min, c.adp.obstacle_scale)
+    kappa = adp.risk_factor(params.rbf, m)
+    e = (s - s_star) / ps
+
+    # 4. TD on the previous transition
+    tds = td_settings(cfg)
+    learn = cstate.has_prev & c.adp.enabled & (c.adp.alpha_td > 0)
+    # The TD step is a learning rule, not part of the differentiable policy: it runs on
+    # stop-gradient inputs and enters as a constant increment (d critic'/d critic = I), so
+    # gradients of a step w.r.t. the critic and the RBF map stay finite (eigh derivatives at
+    # repeated eigenvalues, e.g. P = I, are NaN).
+    sg = jax.lax.stop_gradient
+    critic_sg = sg(cstate.critic)
+    critic_new, td_delta, _ = adp.td_update(critic_sg, sg(cstate.e_prev), sg(cstate.kappa_prev), sg(cstate.cost_prev), sg(e), sg(kappa), tds)
+    increment = jax.tree_util.tree_map(lambda a, b: jnp.where(learn, a - b, 0.0), critic_new, critic_sg)
+    critic = jax.tree_util.tree_map(lambda a, d: a + d, cstate.critic, increment)
+    P_track = adp.p_track(critic, kappa if c.adp.enabled else jnp.ones((), dtype))
+
+    # 5. VICG
+    wRc = kin.camera_pose(x, geom)[:3, :3]
+    xn, yn = camera.normalized(K, s)
+    wv = visible.astype(dtype)
+    nvis = jnp.maximum(jnp.sum(wv), 1.0)
+    centroid = jnp.stack([jnp.sum(xn * wv) / nvis, jnp.sum(yn * wv) / nvis])
+    theta_t = vicg.target_azimuth(wRc, centroid)
+    theta_t = jnp.where(any_visible, theta_t, x[2] + x[3])  # no feature: keep looking where the camera looks
+    g = vicg.vicg_step(
+        scan.points, scan.hit, x[2], theta_t, cstate.delta_filtered, dt, cfg.robot.safety_radius, beam_spacing(cfg), c.vicg, clr.m_c
+    )
+    gc = c.guidance
+    if gc.mode == "goal":
+        Zs_goal = Z_star if Z_star is not None else jnp.full((4,), c.depth.z_init, dtype)
+        gest = goal.estimate(cstate.goal_q, cstate.goal_have, x, s, visible, K, geom, s_star, Zs_goal, cfg.camera.min_depth,
+                             gc.goal_iterations, gc.goal_init_iterations, gc.goal_accept_px)
+        have_goal = gest.ok | cstate.goal_have
+        g_xy = goal.base_goal(gest.q, x[2], geom)
+        # D8: the goal moves with the target: its velocity is the target centroid's, low-passed (the
+        # goal's own xy carries the target's yaw noise times the viewing distance: 0.21 -> 0.09 m/s
+        # rms velocity error on the hardware passage)
+        a = min(dt / gc.goal_velocity_tau, 1.0)
+        cP_goal = goal.target_in_desired_camera(K, s_star, Zs_goal)
+        v_meas = (goal.target_centroid_xy(gest.q, geom, cP_goal) - goal.target_centroid_xy(cstate.goal_q, geom, cP_goal)) / dt
+        fresh = gest.ok & cstate.goal_have & jnp.all(jnp.isfinite(v_meas))
+        goal_v = jnp.where(fresh, (1.0 - a) * cstate.goal_v + a * v_meas, cstate.goal_v)
+        gd = guidance.guide(gc, x[:3], g_xy, scan.points, scan.hit, theta_t, cstate.guide_choice, cstate.has_prev,
+                            r_plan, 0.5 * math.radians(cfg.lidar.fov_deg), cfg.robot.v_max, cfg.robot.pan_max,
+                            goal_velocity=goal_v)
+    else:  # paper A as printed: VICG only; the goal fields are carried unchanged
+        z0 = jnp.zeros((), dtype)
+        gest = goal.GoalEstimate(q=cstate.goal_q, residual_px=z0, ok=jnp.asarray(False), Z=Z)
+        have_goal = jnp.asarray(False)
+        g_xy = jnp.full((2,), jnp.nan, dtype)
+        goal_v = cstate.goal_v
+        gd = guidance.GuidanceOutput(theta_ref=g.theta_ref, v_ref=z0, heading_weight=jnp.ones((), dtype), free=clr.m_c,
+                                     goal_distance=jnp.asarray(jnp.nan, dtype), direct_free=jnp.asarray(False),
+                                     choice=cstate.guide_choice)
+    use_goal = (gc.mode == "goal") & have_goal
+    theta_ref = jnp.where(use_goal, gd.theta_ref, g.theta_ref)
+    Z_qp = jnp.where(use_goal & gest.ok & gc.use_goal_depth, gest.Z, Z) if gc.mode == "goal" else Z
+
+    # 6. QP
+    U_bar = jnp.where(cstate.plan_ok, jnp.concatenate([cstate.plan[1:], cstate.plan[-1:]], axis=0), jnp.zeros_like(cstate.plan))
+    U_bar = jax.vmap(lambda u: jnp.clip(u, limits.u_min, limits.u_max))(U_bar)
+    goal_terms = {}
+    if gc.mode == "goal":
+        # D5: the target moves with the virtual goal (a translating marker moves its viewing pose alike)
+        v_target = jnp.where(use_goal, gc.feature_feedforward, 0.0) * jnp.concatenate([goal_v, jnp.zeros(1, dtype)])
+        goal_terms = dict(v_ref=gd.v_ref, q_speed=gc.q_speed * use_goal.astype(dtype),
+                          heading_scale=jnp.where(use_goal, gd.heading_weight, 1.0),
+                          base_tracking=gc.base_tracking, terminal_base_tracking=gc.terminal_base_tracking,
+                          target_velocity=v_target if gc.feature_feedforward > 0 else None)
+    prob = mpc.assemble(
+        cfg, K, geom, limits, x, s, Z_qp, visible, s_star, theta_ref, cstate.u_last, U_bar, P_track, Z_star, corridor_margin=clr.m_c,
+        **goal_terms,
+    )
+    g = g.replace(theta_ref=theta_ref)
+    return Prepared(
+        x=x, s=s, visible=visible, any_visible=any_visible, state_ok=state_ok, finite_px=finite_px, lidar_bad=lidar_bad,
+        depth=est, A0=A0, clearance=clr, margins=m, kappa=kappa, e=e, critic=critic, td_delta=td_delta, guidance=g,
+        U_bar=U_bar, problem=prob, goal=gest, guide=gd, goal_xy=jnp.where(use_goal, g_xy, jnp.nan), goal_v=goal_v,
+    )
+
+
+def step(
+    cfg: Config,
+    params: ControllerParams,
+    cstate: ControllerState,
+    obs: Observation,
+    s_star: Array,
+    Z_star: Array | None = None,
+) -> tuple[Array, ControllerState, StepInfo]:
+    """One CoVG-MPC control step. ``cfg`` is static (use ``functools.partial`` or a closure)."""
+    c = cfg.controller
+    dt = cfg.sim.dt
+    dtype = obs.s.dtype
+    K = camera.Intrinsics.from_config(cfg.camera, dtype)
+    limits = kin.Limits.from_config(cfg.robot, dtype)
+    pre = prepare(cfg, params, cstate, obs, s_star, Z_star)
+    x, s, visible, any_visible, e, g, U_bar, prob = pre.x, pre.s, pre.visible, pre.any_visible, pre.e, pre.guidance, pre.U_bar, pre.problem
+    state_ok = pre.state_ok
+
+    warm = jnp.concatenate([U_bar.reshape(-1), jnp.zeros(c.horizon, dtype)])
+    sol = qp.solve(prob.H, prob.f, prob.C, prob.d, qp_settings(cfg, dtype), warm_x=warm)
+    plan = sol.x[: 4 * c.horizon].reshape(c.horizon, 4)
+    qp_failed = (sol.status >= qp.INFEASIBLE) | ~jnp.all(jnp.isfinite(plan))
+    obs_bad = ~state_ok | ~any_visible
+
+    # 7. act, or fall back
+    w = allocation.feature_metric(K, s, visible, jnp.asarray(c.q_track, dtype), cfg.camera.border_px, c.border_band_px, c.border_gain, c.unreliable_weight)
+    fallback = qp_failed | obs_bad
+
+    def stop_and_track():
+        ppc = allocation.posture_priority(pre.A0, w, -c.gain_k * (s - s_star), c.lambda_g, c.lambda_b)
+        return jnp.concatenate([jnp.zeros(2, dtype), jnp.where(any_visible, ppc.u_g, 0.0)])
+
+    # the gimbal-only allocation is needed only on a fallback without a previous plan (a branch:
+    # skipped in the single-step path, a select under vmap)
+    fallback_u = jax.lax.cond(fallback & ~cstate.plan_ok, stop_and_track, lambda: U_bar[0])
+    u_cmd = jnp.where(fallback, fallback_u, plan[0])
+    u_cmd = jnp.where(jnp.all(jnp.isfinite(u_cmd)), u_cmd, jnp.zeros(4, dtype))
+    u = kin.saturate_input(u_cmd, cstate.u_last, limits, dt)
+
+    # stage cost for TD (eq. 47), consistent with the MPC stage cost
+    stage = e @ (w * e) + u @ (jnp.asarray(c.r, dtype) * u) + c.q_theta * vicg.wrap(x[2] - g.theta_ref) ** 2
+
+    flags = (
+        qp_failed.astype(jnp.int32) * FLAG_QP_FAILED
+        + fallback.astype(jnp.int32) * FLAG_FALLBACK
+        + jnp.any(~pre.finite_px).astype(jnp.int32) * FLAG_BAD_PIXELS
+        + pre.lidar_bad.astype(jnp.int32) * FLAG_BAD_LIDAR
+        + (~state_ok).astype(jnp.int32) * FLAG_BAD_STATE
+        + (~any_visible).astype(jnp.int32) * FLAG_NO_FEATURES
+    )
+    new_plan = jnp.where(fallback, U_bar, plan)
+    new_state = ControllerState(
+        critic=pre.critic,
+        delta_filtered=g.delta_filtered,
+        depth=pre.depth,
+        u_last=u,
+        plan=new_plan,
+        plan_ok=~fallback,
+        s_prev=s,
+        visible_prev=visible,
+        state_prev=x,
+        e_prev=e,
+        kappa_prev=pre.kappa,
+        cost_prev=stage,
+        has_prev=jnp.asarray(True),
+        step=cstate.step + 1,
+        goal_q=pre.goal.q,
+        goal_have=cstate.goal_have | pre.goal.ok,
+        guide_choice=pre.guide.choice,
+        goal_v=pre.goal_v,
+    )
+    info = StepInfo(
+        qp_status=sol.status,
+        qp_iterations=sol.iterations,
+        qp_violation=sol.primal_violation,
+        fallback=fallback,
+        flags=flags,
+        kappa=pre.kappa,
+        margins=pre.margins,
+        theta_ref=g.theta_ref,
+        delta_oa=g.delta_oa,
+        f_net=g.f_net,
+        d_min=pre.clearance.d_min,
+        m_c=pre.clearance.m_c,
+        td_delta=pre.td_delta,
+        depth=pre.depth.Z,
+        stage_cost=stage,
+        plan=plan,
+        v_ref=pre.guide.v_ref if c.guidance.mode == "goal" else jnp.zeros((), dtype),
+        goal_xy=pre.goal_xy,
+        goal_v=pre.goal_v,
+    )
+    return u, new_state, info

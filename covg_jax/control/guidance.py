@@ -1,0 +1,176 @@
+"""Goal-directed guidance from the current lidar scan (no map): the heading and speed references of
+the default CoVG-MPC (docs/controller.md, decision D2). Replaces VICG's heading (eq. 26-36), which
+stays in ``covg_mpc_paper``.
+
+Inputs: the goal base position g (``goal.py``, from vision), the base pose, the scan points in the
+base frame, the target azimuth and the previous choice. For each of ``num_headings`` candidate
+world headings beta_k (the full circle), with u_k its unit vector:
+
+* free distance d_k: how far a disc of radius r_f moves along u_k before it touches a scan point
+  ahead of its centre (the corridor test of eq. 10 in the candidate's direction), capped at
+  ``lookahead``; candidates outside the lidar's field of view get ``unseen_free`` and a cost
+  ``w_unseen`` (unknown space: chosen only when every seen heading is worse, e.g. boxed in; without
+  the cost, a scan that no longer shows an obstacle behind the robot made its way look free and
+  the choice flipped back and forth);
+* end point O_k = p + min(d_k, |g - p|) u_k; cost, as in tangent-bug planners,
+
+      J_k = |O_k - p| + |g - O_k| + w_block b_k (b_k in [0, 1]: how deep the segment O_k -> g
+            passes into the rho-disc of a scan point, 0 clear)
+            + w_turn |wrap(beta_k - beta_prev)| + w_fov max(0, |wrap(theta_t - beta_k)| - pan_reach)
+            + w_short [d_k < min_free] + w_unseen [beta_k outside the lidar's view],
+
+  so the direct heading wins whenever the way to the goal is free (J = |g - p|), a blocked heading
+  is never chosen while an unblocked one exists, the side chosen once is kept (hysteresis: the
+  turn term against the previous choice) and headings that would need more pan than the gimbal
+  has (the target out of reach) are avoided.
+
+Outputs: theta_ref = beta_k* and v_ref = min(v_max, k_free (d_k* - stop_margin), k_goal |g - p|),
+reduced by cos^2 of the heading error (0 beyond 90 degrees: turn first). Within ``near_radius`` of
+the goal with the direct way free, theta_ref is the bearing to g and v_ref = k_goal |g - p| cos(alpha),
+the polar go-to-point law of a unicycle; within ``arrive_radius`` the heading is left free. For a
+moving target the goal's velocity (estimated by the controller from successive goal estimates) is
+fed forward: v_ref += feedforward * max(v_g . heading, 0) cos(err)^+ .
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax import Array
+
+from covg_jax.config import GuidanceConfig
+from covg_jax.model.numerics import safe_norm, safe_sqrt
+
+
+def wrap(a: Array) -> Array:
+    return jnp.pi - jnp.mod(jnp.pi - a, 2 * jnp.pi)
+
+
+def bearing_of(v: Array, default: Array) -> Array:
+    """atan2(v_y, v_x), ``default`` for v = 0 (with a finite gradient there, unlike atan2's)."""
+    ok = jnp.sum(v * v) > 0
+    vv = jnp.where(ok, v, jnp.ones_like(v))
+    return jnp.where(ok, jnp.arctan2(vv[1], vv[0]), default)
+
+
+@struct.dataclass
+class GuidanceOutput:
+    theta_ref: Array  # world heading reference
+    v_ref: Array  # forward speed reference (m/s)
+    heading_weight: Array  # 0..1: how much the heading reference counts (0 on arrival)
+    free: Array  # free distance along the chosen heading (m)
+    goal_distance: Array  # |g - p| (m)
+    direct_free: Array  # bool: the straight way to the goal is free
+    choice: Array  # chosen world heading, the next step's hysteresis anchor
+
+
+def free_distances(points_w: Array, hit: Array, p: Array, dirs: Array, rho: float, cap: float) -> Array:
+    """d_k (K,): distance a disc of radius rho centred at p moves along dirs[k] (unit, (K, 2))
+    before touching a point (points_w (B, 2) world, valid where ``hit``), capped at ``cap``."""
+    rel = points_w - p[None]  # (B, 2)
+    t = rel @ dirs.T  # (B, K) along
+    l = rel[:, 0:1] * dirs[None, :, 1] - rel[:, 1:2] * dirs[None, :, 0]  # (B, K) lateral (sign irrelevant)
+    inside = hit[:, None] & (jnp.abs(l) < rho) & (t >= 0)  # a point behind the centre is moved away from
+    d = t - safe_sqrt(rho * rho - l * l)  # finite gradient where the point is beside the disc
+    d = jnp.where(inside, d, cap)
+    return jnp.clip(jnp.min(d, axis=0), 0.0, cap)
+
+
+def segment_blocked(points_w: Array, hit: Array, a: Array, b: Array, rho: float) -> Array:
+    """(K,) in [0, 1]: how deep the segment a_k -> b (a (K, 2), b (2,)) passes into the rho-disc of
+    the nearest hit point: 0 clear, 1 through a point (graded, so that among blocked ways the least
+    blocked one is preferred)."""
+    # coordinates split into (B, K) arrays (a trailing axis of size 2 vectorises badly on CPU: 3x
+    # slower); the same arithmetic as with 2-vectors
+    abx, aby = b[0] - a[:, 0], b[1] - a[:, 1]  # (K,)
+    L2 = jnp.maximum(abx * abx + aby * aby, 1e-12)
+    px, py = points_w[:, 0:1], points_w[:, 1:2]  # (B, 1)
+    ax, ay = a[None, :, 0], a[None, :, 1]  # (1, K)
+    tt = jnp.clip(((px - ax) * abx[None] + (py - ay) * aby[None]) / L2[None], 0.0, 1.0)  # (B, K)
+    dx = px - (ax + tt * abx[None])
+    dy = py - (ay + tt * aby[None])
+    dist2 = dx * dx + dy * dy
+    dmin = jnp.sqrt(jnp.min(jnp.where(hit[:, None], dist2, jnp.inf), axis=0) + 1e-12)
+    return jnp.clip((rho - dmin) / rho, 0.0, 1.0)
+
+
+def admissible_goal(points_w: Array, hit: Array, g: Array, rho: float, iterations: int = 3) -> Array:
+    """The goal pushed out of the rho-discs of the scan points (a few projection steps, each away
+    from the nearest hit point to distance rho): where the base may stand. A moving target can
+    carry its viewing pose into an obstacle's safety band; standing at the nearest admissible point
+    costs little image error (a lateral offset changes only the viewing angle, a fraction of a
+    pixel on the hardware passage, experiments/hardware_bound.py), while steering at the inadmissible
+    goal kept the base grinding along the band's edge with a short free distance (D6)."""
+
+    def push(gg, _):
+        rel = gg[None] - points_w
+        dist = jnp.sqrt(jnp.sum(rel * rel, -1) + 1e-12)
+        dist = jnp.where(hit, dist, jnp.inf)
+        j = jnp.argmin(dist)
+        out = points_w[j] + rho * rel[j] / dist[j]
+        return jnp.where(dist[j] < rho, out, gg), None
+
+    g_adm, _ = jax.lax.scan(push, g, None, length=iterations)
+    return g_adm
+
+
+def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Array, theta_target: Array, prev_choice: Array,
+          have_prev: Array, safety_radius: float, lidar_half_fov: float, v_max: float, pan_max: float,
+          goal_velocity: Array | None = None) -> GuidanceOutput:
+    """One guidance update (module docstring). ``points_b`` (B, 2) scan points in the base frame.
+    ``goal_velocity`` (2,): the goal's estimated world velocity; ``feedforward`` times its
+    component along the heading is added to v_ref (a moving target is followed without the lag of
+    the proportional law)."""
+    dtype = pose.dtype
+    p, th = pose[:2], pose[2]
+    c, s = jnp.cos(th), jnp.sin(th)
+    R = jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+    pts = points_b @ R.T + p[None]
+    rho = safety_radius + cfg.margin  # for the way from an end point to the goal
+    if cfg.admissible_goal:
+        g = admissible_goal(pts, hit, g, rho)
+    Kc = cfg.num_headings
+    beta = th + jnp.arange(Kc, dtype=dtype) * (2 * jnp.pi / Kc)
+    beta = wrap(beta)
+    dirs = jnp.stack([jnp.cos(beta), jnp.sin(beta)], -1)
+    d = free_distances(pts, hit, p, dirs, safety_radius, cfg.lookahead)
+    rel = wrap(beta - th)
+    seen = jnp.abs(rel) <= lidar_half_fov
+    d = jnp.where(seen, d, jnp.minimum(d, cfg.unseen_free))
+    to_g = g - p
+    dg = safe_norm(to_g)
+    travel = jnp.minimum(d, dg)
+    O = p[None] + travel[:, None] * dirs
+    blocked = segment_blocked(pts, hit, O, g, rho)
+    anchor = jnp.where(have_prev, prev_choice, bearing_of(to_g, th))
+    J = (travel + safe_norm(g[None] - O)
+         + cfg.w_block * blocked
+         + cfg.w_turn * jnp.abs(wrap(beta - anchor))
+         + cfg.w_fov * jnp.maximum(jnp.abs(wrap(theta_target - beta)) - pan_max, 0.0)
+         + cfg.w_short * (d < cfg.min_free)
+         + cfg.w_unseen * ~seen)
+    k = jnp.argmin(J)
+    choice = beta[k]
+    free = d[k]
+    # the direct way: the goal bearing's own free distance
+    bearing = bearing_of(to_g, th)
+    u_g = jnp.stack([jnp.cos(bearing), jnp.sin(bearing)])
+    d_direct = free_distances(pts, hit, p, u_g[None], safety_radius, cfg.lookahead)[0]
+    direct_free = (d_direct >= jnp.minimum(dg, cfg.lookahead) - 1e-3) & (jnp.abs(wrap(bearing - th)) <= lidar_half_fov)
+    near = (dg <= cfg.near_radius) & direct_free
+    theta_ref = jnp.where(near, bearing, choice)
+    err = wrap(theta_ref - th)
+    align = jnp.maximum(jnp.cos(err), 0.0)
+    v_far = jnp.minimum(jnp.minimum(v_max, cfg.k_free * jnp.maximum(free - cfg.stop_margin, 0.0)), cfg.k_goal * dg) * align**2
+    arrive = dg <= cfg.arrive_radius
+    # polar go-to-point: the speed follows the goal's projection on the heading (never backwards)
+    v_near = jnp.minimum(v_max, cfg.k_goal * dg) * jnp.maximum(jnp.cos(wrap(bearing - th)), 0.0)
+    v_ref = jnp.where(near | arrive, v_near, v_far)
+    if goal_velocity is not None:
+        ff = cfg.feedforward * jnp.maximum(goal_velocity @ jnp.stack([c, s]), 0.0) * align
+        v_ref = jnp.minimum(v_ref + ff, v_max)
+    hw = jnp.where(arrive, 0.0, 1.0).astype(dtype)
+    theta_ref = jnp.where(arrive, th, theta_ref)
+    return GuidanceOutput(theta_ref=wrap(theta_ref), v_ref=v_ref.astype(dtype), heading_weight=hw, free=free,
+                          goal_distance=dg, direct_free=direct_free, choice=jnp.where(near, bearing, choice))
