@@ -102,3 +102,14 @@ def test_old_flat_paths_import_the_moved_modules():
     from covg_jax.deploy.online import OnlineController as OC
 
     assert OnlineController is OC
+
+
+def test_the_committed_layer_graph_is_the_generated_one():
+    pytest.importorskip("grimp")
+    sys.path.insert(0, str(ROOT / "experiments"))
+    try:
+        import architecture_graph as ag
+    finally:
+        sys.path.pop(0)
+    block, _ = ag.mermaid()
+    assert ag.committed_block(ag.DOC.read_text()) == block, "run: python experiments/architecture_graph.py --write"
