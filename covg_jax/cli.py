@@ -1,6 +1,6 @@
 """The ``covg`` command.
 
-    covg check-config FILE            validate a config and print it resolved (YAML)
+    covg check-config FILE [--print]  validate a config (one line; --print: and print it resolved, YAML)
     covg show-scene CONFIG [--seed S] [--out FILE.png]
                                       draw a scene: the configured one, or a random draw with --seed
     covg sweep CONFIG [--scenes N] [--seed S] [--controller NAME] [--out DIR] [--fixed-scene]
@@ -33,8 +33,11 @@ from covg_jax.config import ConfigError, config_to_dict, resolve_config
 
 def _cmd_check_config(args) -> int:
     cfg = resolve_config(args.config)
-    print(f"# {args.config}: valid")
-    print(yaml.safe_dump(config_to_dict(cfg), sort_keys=False, default_flow_style=None), end="")
+    if args.print:
+        print(f"# {args.config}: valid")
+        print(yaml.safe_dump(config_to_dict(cfg), sort_keys=False, default_flow_style=None), end="")
+    else:
+        print(f"{args.config}: valid")
     return 0
 
 
@@ -250,41 +253,42 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="covg", description="CoVG-MPC visual servoing in JAX")
     sub = p.add_subparsers(dest="command", required=True)
 
-    c = sub.add_parser("check-config", help="validate a config file and print it resolved")
-    c.add_argument("config")
+    c = sub.add_parser("check-config", help="validate a config file (one line; --print shows it resolved)")
+    c.add_argument("config", help="a YAML path or a built-in config name (paper_sim, hardware)")
+    c.add_argument("--print", action="store_true", help="also print the resolved config as YAML")
     c.set_defaults(func=_cmd_check_config)
 
     s = sub.add_parser("show-scene", help="draw a scene: top-down map beside the camera image")
-    s.add_argument("config", nargs="?", default="paper_sim")
+    s.add_argument("config", nargs="?", default="paper_sim", help="a YAML path or a built-in config name (default paper_sim)")
     s.add_argument("--seed", type=int, default=None, help="draw a random scene from the config's generator")
-    s.add_argument("--out", default="scene.png")
+    s.add_argument("--out", default="scene.png", help="PNG file to write (default scene.png)")
     s.set_defaults(func=_cmd_show_scene)
 
     from covg_jax.control.controllers import NAMES
 
     w = sub.add_parser("sweep", help="closed-loop episodes over many scenes")
-    w.add_argument("config", nargs="?", default="paper_sim")
-    w.add_argument("--scenes", type=int, default=64)
-    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("config", nargs="?", default="paper_sim", help="a YAML path or a built-in config name (default paper_sim)")
+    w.add_argument("--scenes", type=int, default=64, help="number of episodes (default 64)")
+    w.add_argument("--seed", type=int, default=0, help="seed of the scenes and noise; the same seed gives the same sweep (default 0)")
     w.add_argument("--controller", default=None, help=f"one of {', '.join(NAMES)} (default: controller.name of the config)")
     w.add_argument("--steps", type=int, default=None, help="override sim.steps")
-    w.add_argument("--out", default="out/sweep")
+    w.add_argument("--out", default="out/sweep", help="output folder, replaced atomically (default out/sweep)")
     w.add_argument("--fixed-scene", action="store_true", help="the configured scene with jittered start poses, not random scenes")
     w.add_argument("--float64", action="store_true", help="run in float64 (default float32)")
     w.add_argument("--plot-episodes", type=int, default=8, help="episodes re-run with trajectories for the figures")
     w.add_argument("--untrained", action="store_true", help="the untrained default parameters, not the committed trained bundle")
     w.add_argument("--bag-episodes", type=int, default=0, metavar="N",
                    help="also write the first N episodes as ROS 2 bags in OUT/bags/ (docs/bags.md)")
-    w.add_argument("--no-progress", action="store_true")
+    w.add_argument("--no-progress", action="store_true", help="no progress bar")
     w.set_defaults(func=_cmd_sweep)
 
     r = sub.add_parser("run", help="one episode of the configured scene, with figures")
-    r.add_argument("config", nargs="?", default="paper_sim")
+    r.add_argument("config", nargs="?", default="paper_sim", help="a YAML path or a built-in config name (default paper_sim)")
     r.add_argument("--controller", default=None, help=f"one of {', '.join(NAMES)}")
     r.add_argument("--steps", type=int, default=None, help="override sim.steps")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--out", default="out/run")
-    r.add_argument("--float64", action="store_true")
+    r.add_argument("--seed", type=int, default=0, help="seed of the episode's noise (default 0)")
+    r.add_argument("--out", default="out/run", help="folder for the figures (default out/run)")
+    r.add_argument("--float64", action="store_true", help="run in float64 (default float32)")
     r.add_argument("--untrained", action="store_true", help="the untrained default parameters, not the committed trained bundle")
     r.add_argument("--bag", default=None, metavar="DIR", help="also write the episode as a ROS 2 bag (rosbag2, MCAP storage) at DIR")
     r.set_defaults(func=_cmd_run)
@@ -300,7 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="topic of a role (features, scan, joints, odom, cmd_vel, gimbal_cmd, status); repeatable")
     rp.add_argument("--dtype", default=None, choices=("float32", "float64"), help="controller precision (default: the bundle's)")
     rp.add_argument("--use-function", action="store_true", help="run the bundle's serialized jax.export step")
-    rp.add_argument("--no-progress", action="store_true")
+    rp.add_argument("--no-progress", action="store_true", help="no progress bar")
     rp.set_defaults(func=_cmd_replay)
 
     bi = sub.add_parser("bag-info", help="topics, types and message counts of a ROS 2 bag")
@@ -308,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     bi.set_defaults(func=_cmd_bag_info)
 
     q = sub.add_parser("reproduce", help="regenerate a paper's tables and figures (paper-a: CoVG-MPC; paper-b: IBVS-NMPC)")
-    q.add_argument("target", choices=("paper-a", "paper-b"))
+    q.add_argument("target", choices=("paper-a", "paper-b"), help="paper-a (CoVG-MPC, section IV) or paper-b (IBVS-NMPC)")
     q.add_argument("--out", default=None, help="output folder (default out/paper_a or out/paper_b)")
     q.add_argument("--scenes", type=int, default=1000, help="paper-a: random scenes of the randomized comparison")
     q.add_argument("--hw-reps", type=int, default=100, help="paper-a: repetitions of the hardware-style run")
@@ -316,21 +320,21 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--steps", type=int, default=None, help="paper-a: override every episode length (smoke runs)")
     q.add_argument("--quick", action="store_true", help="paper-b: a small smoke run")
     q.add_argument("--runs", type=int, default=None, help="paper-b: Monte-Carlo runs per disturbance level (default: the config's)")
-    q.add_argument("--no-progress", action="store_true")
+    q.add_argument("--no-progress", action="store_true", help="no progress bars")
     q.set_defaults(func=_cmd_reproduce)
 
     b = sub.add_parser("robustness", help="success and collision rate versus fault level (docs/robustness.md)")
-    b.add_argument("config", nargs="?", default="paper_sim")
-    b.add_argument("--out", default="out/robustness")
+    b.add_argument("config", nargs="?", default="paper_sim", help="a YAML path or a built-in config name (default paper_sim)")
+    b.add_argument("--out", default="out/robustness", help="output folder (default out/robustness)")
     b.add_argument("--scenes", type=int, default=None, help="scenes per (fault kind, level) cell (robustness.scenes)")
     b.add_argument("--steps", type=int, default=None, help="episode length in steps (robustness.steps)")
     b.add_argument("--methods", default=None, help="comma-separated controllers (robustness.methods)")
     b.add_argument("--kinds", default=None, help="comma-separated fault kinds (robustness.kinds)")
     b.add_argument("--levels", default=None, help="comma-separated multiples of the nominal magnitudes (robustness.levels)")
-    b.add_argument("--seed", type=int, default=None)
+    b.add_argument("--seed", type=int, default=None, help="seed of the scenes (robustness.seed)")
     b.add_argument("--scene-set", choices=("random", "fixed"), default=None, help="robustness.scene_set")
     b.add_argument("--full-rate", action="store_true", help="the config's own dt and horizon (robustness.reduced_rate: false)")
-    b.add_argument("--no-progress", action="store_true")
+    b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.set_defaults(func=_cmd_robustness)
 
     from covg_jax import train_cli

@@ -68,7 +68,7 @@ def register(subparsers) -> None:
     t.add_argument("config", help="training YAML, e.g. configs/train_paper_sim.yaml")
     t.add_argument("--out", default=None, help="output folder (default out/train_<config name>)")
     t.add_argument("--resume", action="store_true", help="continue from the newest good checkpoint in --out")
-    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--no-progress", action="store_true", help="no progress bars")
     t.set_defaults(func=_cmd_train)
 
     e = subparsers.add_parser("export", help="write a deployable bundle from a training output folder (docs/export.md)")

@@ -123,7 +123,9 @@ def test_replace_validates():
 
 def test_cli_check_config(tmp_path):
     ok = subprocess.run([sys.executable, "-m", "covg_jax.cli", "check-config", "paper_sim"], capture_output=True, text=True)
-    assert ok.returncode == 0 and "horizon: 10" in ok.stdout
+    assert ok.returncode == 0 and ok.stdout == "paper_sim: valid\n"
+    shown = subprocess.run([sys.executable, "-m", "covg_jax.cli", "check-config", "paper_sim", "--print"], capture_output=True, text=True)
+    assert shown.returncode == 0 and "horizon: 10" in shown.stdout
     d = set_path(base(), "lidar.num_beams", 0)
     f = tmp_path / "c.yaml"
     f.write_text(yaml.safe_dump(d))
