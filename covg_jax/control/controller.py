@@ -39,7 +39,7 @@ from flax import struct
 from jax import Array
 
 from covg_jax.control import adp, allocation, goal, guidance, mpc, vicg
-from covg_jax.model import camera, depth, kinematics as kin, lidar
+from covg_jax.model import camera, depth, kinematics as kin, lidar, system as system_mod
 from covg_jax.solvers import qp
 from covg_jax.config import Config
 
@@ -216,14 +216,15 @@ def prepare(
     obs: Observation,
     s_star: Array,
     Z_star: Array | None = None,
+    system: system_mod.System | None = None,
 ) -> Prepared:
-    """Steps 1-5 of the loop and the QP assembly of step 6 (see the module docstring)."""
+    """Steps 1-5 of the loop and the QP assembly of step 6 (see the module docstring).
+    ``system``: the robot model (``model.system``), built from ``cfg`` when not given."""
     c = cfg.controller
     dt = cfg.sim.dt
     dtype = obs.s.dtype
-    K = camera.Intrinsics.from_config(cfg.camera, dtype)
-    geom = kin.Geometry.from_config(cfg.robot, dtype)
-    limits = kin.Limits.from_config(cfg.robot, dtype)
+    sy = system_mod.of(cfg, dtype, system)
+    K, geom, limits = sy.K, sy.geom, sy.limits
     ps = c.pixel_scale
     # 1. sanitise
     uv = obs.s.reshape(4, 2)
@@ -339,14 +340,16 @@ def step(
     obs: Observation,
     s_star: Array,
     Z_star: Array | None = None,
+    system: system_mod.System | None = None,
 ) -> tuple[Array, ControllerState, StepInfo]:
-    """One CoVG-MPC control step. ``cfg`` is static (use ``functools.partial`` or a closure)."""
+    """One CoVG-MPC control step. ``cfg`` is static (use ``functools.partial`` or a closure);
+    ``system`` the robot model built once at the edge (``model.system``; from ``cfg`` if None)."""
     c = cfg.controller
     dt = cfg.sim.dt
     dtype = obs.s.dtype
-    K = camera.Intrinsics.from_config(cfg.camera, dtype)
-    limits = kin.Limits.from_config(cfg.robot, dtype)
-    pre = prepare(cfg, params, cstate, obs, s_star, Z_star)
+    sy = system_mod.of(cfg, dtype, system)
+    K, limits = sy.K, sy.limits
+    pre = prepare(cfg, params, cstate, obs, s_star, Z_star, sy)
     x, s, visible, any_visible, e, g, U_bar, prob = pre.x, pre.s, pre.visible, pre.any_visible, pre.e, pre.guidance, pre.U_bar, pre.problem
     state_ok = pre.state_ok
 

@@ -19,6 +19,7 @@ from covg_jax.config import Config
 from covg_jax.control import adp, controller as ctl
 from covg_jax.deploy import guard
 from covg_jax.model import lidar as lidar_mod
+from covg_jax.model.system import System
 
 
 # --------------------------------------------------------------------------------------------
@@ -96,7 +97,9 @@ class OnlineController:
         self.max_gap = g.max_gap_steps * cfg.sim.dt
         # beam angles once (not an eager linspace per step): in the controller dtype for the scan,
         # as float64 for the guard's geometry
-        self._scan_angles = np.asarray(lidar_mod.beam_angles(cfg.lidar, self.dtype.type), self.np_dtype)
+        # the robot model once for this controller (model.system), handed to every step
+        self.system = System.from_config(cfg, self.dtype)
+        self._scan_angles = np.asarray(self.system.beam_angles, self.np_dtype)
         self._beam_angles = self._scan_angles.astype(np.float64)
         a = cfg.controller.adp
         self._learns = bool(a.enabled and a.alpha_td > 0)
@@ -108,11 +111,11 @@ class OnlineController:
             Z_star = sc.Z_star if Z_star is None else Z_star
         self.s_star = jnp.asarray(s_star, self.dtype)
         self.Z_star = jnp.asarray(Z_star, self.dtype)
-        cfg_ = cfg
+        cfg_, sy = cfg, self.system
         self._init = jax.jit(lambda p, o: ctl.init_state(cfg_, p, o, self.dtype))
         if exported is None:
             def step(p, c, o, ss, zs):  # the same outputs as the serialized function
-                u, c1, info = ctl.step(cfg_, p, c, o, ss, zs)
+                u, c1, info = ctl.step(cfg_, p, c, o, ss, zs, sy)
                 return u, c1, {"kappa": info.kappa, "td_delta": info.td_delta, "qp_status": info.qp_status, "flags": info.flags}
 
             self._jit_step = jitted = jax.jit(step)

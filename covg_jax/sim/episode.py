@@ -49,7 +49,7 @@ import numpy as np
 from flax import struct
 from jax import Array
 
-from covg_jax.model import camera, kinematics as kin, lidar
+from covg_jax.model import camera, kinematics as kin, lidar, system as system_mod
 from covg_jax.control import controller as ctl
 from covg_jax.config import Config
 from covg_jax.model.scene import Scene, target_points_at
@@ -115,14 +115,15 @@ class EpisodeMetrics:
     rms_px_t: Array  # (T,) RMS pixel error after each step (held after the episode ended)
 
 
-def sense(cfg: Config, scene: Scene, state: Array, t: Array, key: Array, faults=None) -> tuple[ctl.Observation, camera.Projection]:
+def sense(cfg: Config, scene: Scene, state: Array, t: Array, key: Array, faults=None, system=None) -> tuple[ctl.Observation, camera.Projection]:
     """Camera pixels (with Gaussian pixel noise) and the lidar scan at ``state`` and time ``t``.
 
-    ``faults`` (a ``faults.FaultParams``, optional): :func:`sensor_faults` applied to the result."""
+    ``faults`` (a ``faults.FaultParams``, optional): :func:`sensor_faults` applied to the result.
+    ``system``: the robot model (``model.system``; built from ``cfg`` when not given)."""
     dtype = state.dtype
     k_px, k_lidar = jax.random.split(key)
-    K = camera.Intrinsics.from_config(cfg.camera, dtype)
-    geom = kin.Geometry.from_config(cfg.robot, dtype)
+    sy = system_mod.of(cfg, dtype, system)
+    K, geom = sy.K, sy.geom
     P = target_points_at(scene, t)
     proj = camera.project(K, kin.points_in_camera(state, geom, P), cfg.camera.min_depth)
     noise = cfg.sim.pixel_noise_std * jax.random.normal(k_px, (8,), dtype)
@@ -130,11 +131,11 @@ def sense(cfg: Config, scene: Scene, state: Array, t: Array, key: Array, faults=
     obs = ctl.Observation(s=proj.s + noise, visible=proj.visible, lidar=scan, state=state)
     if faults is None:
         return obs, proj
-    return sensor_faults(cfg, scene, state, t, key, faults, obs, proj)
+    return sensor_faults(cfg, scene, state, t, key, faults, obs, proj, sy)
 
 
 def sensor_faults(cfg: Config, scene: Scene, state: Array, t: Array, key: Array, faults, obs: ctl.Observation,
-                  proj: camera.Projection) -> tuple[ctl.Observation, camera.Projection]:
+                  proj: camera.Projection, system=None) -> tuple[ctl.Observation, camera.Projection]:
     """The fault-free ``(obs, proj)`` of :func:`sense` made faulty (``faults.py``): with an
     intrinsics error the camera projects with its true intrinsics (the same pixel-noise draw);
     then extra pixel noise, feature dropouts and the marker occlusion; lidar beam dropouts and
@@ -147,8 +148,9 @@ def sensor_faults(cfg: Config, scene: Scene, state: Array, t: Array, key: Array,
     dtype = state.dtype
     k_px, _ = jax.random.split(key)
     k_fpx, k_fdrop, k_flidar = jax.random.split(jax.random.fold_in(key, flt.FAULT_STREAM), 3)
-    geom = kin.Geometry.from_config(cfg.robot, dtype)
-    K_true = flt.true_intrinsics(faults, camera.Intrinsics.from_config(cfg.camera, dtype))
+    sy = system_mod.of(cfg, dtype, system)
+    geom = sy.geom
+    K_true = flt.true_intrinsics(faults, sy.K)
     proj_t = camera.project(K_true, kin.points_in_camera(state, geom, target_points_at(scene, t)), cfg.camera.min_depth)
     miscal = jnp.any(faults.intrinsics != 1.0)
     proj = jax.tree_util.tree_map(lambda a, b: jnp.where(miscal, a, b), proj_t, proj)
@@ -159,11 +161,11 @@ def sensor_faults(cfg: Config, scene: Scene, state: Array, t: Array, key: Array,
     return ctl.Observation(s=s, visible=visible, lidar=scan, state=obs.state), proj
 
 
-def plant_step(cfg: Config, state: Array, u: Array) -> Array:
+def plant_step(cfg: Config, state: Array, u: Array, system=None) -> Array:
     """One step of the plant under the realised input ``u`` (eq. 8; actuator faults are applied
     before, by ``faults.actuate``)."""
-    limits = kin.Limits.from_config(cfg.robot, state.dtype)
-    return kin.integrate(state, u, cfg.sim.dt, limits)
+    sy = system_mod.of(cfg, state.dtype, system)
+    return kin.integrate(state, u, cfg.sim.dt, sy.limits)
 
 
 def true_clearance(cfg: Config, scene: Scene, state: Array) -> Array:
@@ -256,7 +258,16 @@ def _episode_fns(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: A
     dtype = scene.start_state.dtype
     cfg = controllers.configure(cfg)
     init_fn, policy_step = controllers.policy(cfg)
-    step_fn = controller_step or (lambda p, c, o, sc: policy_step(cfg, p, c, o, sc.s_star, sc.Z_star))
+    # the robot model (model.system), built at the top of each traced piece (init, the scan body) and
+    # handed to the sensor, the plant and the controller; built outside the body it would enter the
+    # loop as operands instead of constants and change XLA's constant folding (float32 round-off)
+    build = lambda: system_mod.System.from_config(cfg, dtype)  # noqa: E731
+    if controller_step is None:
+        def step_fn(p, c, o, sc, sy):
+            return policy_step(cfg, p, c, o, sc.s_star, sc.Z_star, system=sy)
+    else:
+        def step_fn(p, c, o, sc, sy):
+            return controller_step(p, c, o, sc)
     keys = jax.random.split(key, steps + 1)
     ctl_scene = scene
     if faults is not None:
@@ -266,8 +277,9 @@ def _episode_fns(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: A
         act_keys = jax.random.split(jax.random.fold_in(key, flt.ACTUATOR_STREAM), steps)
 
     def init():
+        sy = build()
         x0 = scene.start_state
-        obs0, proj0 = sense(cfg, scene, x0, jnp.zeros((), dtype), keys[0], faults)
+        obs0, proj0 = sense(cfg, scene, x0, jnp.zeros((), dtype), keys[0], faults, sy)
         c0 = init_fn(cfg, params, obs0, dtype, scene=scene) if controllers.privileged(cfg) else init_fn(cfg, params, obs0, dtype)
         extra0 = ()
         if faults is not None:
@@ -277,10 +289,11 @@ def _episode_fns(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: A
         return head, (x0, c0, obs0, initial_events(scene.valid, dtype)) + extra0
 
     def body(carry, k):
+        sy = build()
         x, cs, obs, ev = carry[:4]
         live = k < steps
         active = ~ev.done & live
-        u_c, cs_new, info = step_fn(params, cs, obs, ctl_scene)
+        u_c, cs_new, info = step_fn(params, cs, obs, ctl_scene, sy)
         u = jnp.where(active, u_c, 0.0)
         u_applied, extra1 = u, ()
         if faults is not None:
@@ -290,10 +303,10 @@ def _episode_fns(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: A
             # contracts a*b+c to an FMA depending on the graph around it, so anything else (even
             # a second plant step selected afterwards) does not reproduce the fault-free bits
             u_applied = jnp.where(active, jnp.where(flt.actuator_active(faults), u_f, u_c), 0.0)
-        x1 = jnp.where(active, plant_step(cfg, x, u_applied), x)
+        x1 = jnp.where(active, plant_step(cfg, x, u_applied, sy), x)
         cs_new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), cs_new, cs)
         t1 = (k + 1).astype(dtype) * cfg.sim.dt
-        obs1, proj1 = sense(cfg, scene, x1, t1, keys[jnp.minimum(k + 1, steps)], faults)
+        obs1, proj1 = sense(cfg, scene, x1, t1, keys[jnp.minimum(k + 1, steps)], faults, sy)
         clr = true_clearance(cfg, scene, x1)
         err = rms_px(proj1.s, scene.s_star)
         ev1 = update_events(cfg, ev.replace(done=~active), t1, err, jnp.abs(u_applied[0]), jnp.all(proj1.visible), clr,

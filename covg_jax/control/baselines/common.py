@@ -46,12 +46,13 @@ def init_state(cfg: Config, params, obs: ctl.Observation | None = None, dtype=jn
     )
 
 
-def models(cfg: Config, dtype):
-    """(intrinsics, mount geometry, input limits) of the config, in ``dtype``."""
-    from covg_jax.model import camera
+def models(cfg: Config, dtype, system=None):
+    """(intrinsics, mount geometry, input limits): of ``system`` (``model.system``, built once at
+    the edge) or else of the config, in ``dtype``."""
+    from covg_jax.model import system as system_mod
 
-    return (camera.Intrinsics.from_config(cfg.camera, dtype), kin.Geometry.from_config(cfg.robot, dtype),
-            kin.Limits.from_config(cfg.robot, dtype))
+    sy = system_mod.of(cfg, dtype, system)
+    return sy.K, sy.geom, sy.limits
 
 
 def actuate(cfg: Config, bstate: BaselineState, u_cmd: Array, limits: kin.Limits, ok=True) -> Array:

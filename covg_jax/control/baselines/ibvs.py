@@ -52,12 +52,12 @@ def init(cfg: Config, params, obs=None, dtype=jnp.float32) -> common.BaselineSta
     return common.init_state(cfg, params, obs, dtype)
 
 
-def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation, s_star: Array, Z_star: Array | None = None):
+def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation, s_star: Array, Z_star: Array | None = None, system=None):
     """One classical-IBVS step (same interface as ``controller.step``)."""
     del params
     c = cfg.controller.ibvs
     dtype = obs.s.dtype
-    K, geom, limits = common.models(cfg, dtype)
+    K, geom, limits = common.models(cfg, dtype, system)
     san = common.sanitise(bstate, obs)
     est = common.update_depth(cfg, K, geom, bstate, san)
     Z = depth_for_law(est.Z, Z_star, c.depth, c.z_const)

@@ -115,7 +115,7 @@ def init(cfg: Config, params, obs=None, dtype=jnp.float32) -> common.BaselineSta
     return common.init_state(cfg, params, obs, dtype)
 
 
-def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation, s_star: Array, Z_star: Array | None = None):
+def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation, s_star: Array, Z_star: Array | None = None, system=None):
     """One MPC-HC step: ``sqp_iters`` SQP iterations (same interface as ``controller.step``)."""
     del params
     c = cfg.controller
@@ -123,7 +123,7 @@ def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation
     dt = cfg.sim.dt
     Hh = c.horizon
     dtype = obs.s.dtype
-    K, geom, limits = common.models(cfg, dtype)
+    K, geom, limits = common.models(cfg, dtype, system)
     san = common.sanitise(bstate, obs)
     est = common.update_depth(cfg, K, geom, bstate, san)
     x, s, visible = san.x, san.s, san.visible

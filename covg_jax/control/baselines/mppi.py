@@ -349,12 +349,12 @@ def _info_plan(plan: Array, H: int) -> Array:
 # --------------------------------------------------------------------------------------------
 
 
-def step(cfg: Config, params, st: MPPIState, obs: ctl.Observation, s_star: Array, Z_star: Array | None = None):
+def step(cfg: Config, params, st: MPPIState, obs: ctl.Observation, s_star: Array, Z_star: Array | None = None, system=None):
     """One MPPI step (same interface as ``controller.step``)."""
     del params, Z_star
     m = cfg.controller.mppi
     dtype = obs.s.dtype
-    K, geom, limits = common.models(cfg, dtype)
+    K, geom, limits = common.models(cfg, dtype, system)
     san = common.sanitise(st, obs)
     est = common.update_depth(cfg, K, geom, st, san)
     x, s = san.x, san.s

@@ -115,13 +115,13 @@ def carrot(cfg: Config, field: planning.NavField, p: Array) -> Array:
     return pts[k]
 
 
-def step(cfg: Config, params, state: OracleState, obs: ctl.Observation, s_star: Array, Z_star: Array | None = None):
+def step(cfg: Config, params, state: OracleState, obs: ctl.Observation, s_star: Array, Z_star: Array | None = None, system=None):
     """One oracle step (the interface of ``controller.step``; ``s_star`` and ``Z_star`` only score the
     stage cost: the oracle steers by the map and the goal pose)."""
     del params, Z_star
     o = cfg.controller.oracle
     dtype = obs.s.dtype
-    _, geom, limits = common.models(cfg, dtype)
+    _, geom, limits = common.models(cfg, dtype, system)
     bs, sc, field = state.base, state.scene, state.field
     san = common.sanitise(bs, obs)
     x = san.x

@@ -78,12 +78,12 @@ def init(cfg: Config, params, obs=None, dtype=jnp.float32) -> common.BaselineSta
     return common.init_state(cfg, params, obs, dtype)
 
 
-def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation, s_star: Array, Z_star: Array | None = None):
+def step(cfg: Config, params, bstate: common.BaselineState, obs: ctl.Observation, s_star: Array, Z_star: Array | None = None, system=None):
     """One prescribed-performance IBVS step (same interface as ``controller.step``)."""
     del params
     c = cfg.controller.ppc
     dtype = obs.s.dtype
-    K, geom, limits = common.models(cfg, dtype)
+    K, geom, limits = common.models(cfg, dtype, system)
     san = common.sanitise(bstate, obs)
     t = bstate.step.astype(dtype) * cfg.sim.dt
     rho = funnel(t, c.rho_inf, c.decay)
