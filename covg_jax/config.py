@@ -744,16 +744,28 @@ def config_from_dict(data: dict) -> Config:
     return _build(Config, data, "")
 
 
-def load_config(path: str | Path) -> Config:
-    """Load and validate a YAML config file. Raises :class:`ConfigError` on any problem."""
+def read_yaml_file(path: str | Path, field: str = "<file>") -> Any:
+    """The YAML data of a file, every failure a :class:`ConfigError` naming ``field`` and the path:
+    unreadable, not UTF-8, or not loadable YAML (:func:`parse_yaml`). The one reader of the
+    covg-jax config, the training configs and the paper B config."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ConfigError("<file>", str(path), f"cannot read: {exc.strerror}") from None
+        raise ConfigError(field, str(path), f"cannot read: {exc.strerror}") from None
     except UnicodeDecodeError as exc:
-        raise ConfigError("<file>", str(path), f"not UTF-8 text: {exc.reason} at byte {exc.start}") from None
-    return config_from_dict(parse_yaml(text, str(path)))
+        raise ConfigError(field, str(path), f"not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+    try:
+        return parse_yaml(text, str(path))
+    except ConfigError as exc:
+        if field == "<file>":
+            raise
+        raise ConfigError(field, str(path), exc.reason) from None
+
+
+def load_config(path: str | Path) -> Config:
+    """Load and validate a YAML config file. Raises :class:`ConfigError` on any problem."""
+    return config_from_dict(read_yaml_file(path))
 
 
 def parse_yaml(text: str, where: str = "<text>") -> Any:

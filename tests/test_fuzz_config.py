@@ -462,7 +462,7 @@ def test_truncated_or_flipped_training_yaml(data):
 
 
 @pytest.mark.parametrize("text, path, why", [
-    (b"base: paper_sim\n\xff", "CONFIG", "cannot be read as UTF-8"),  # was UnicodeDecodeError
+    (b"base: paper_sim\n\xff", "CONFIG", "not UTF-8 text"),  # was UnicodeDecodeError
     (b"base: paper_sim\noverrides: {1: 2}\n", "overrides.1", "dotted config path"),  # TypeError: keywords must be strings
     (b"base: paper_sim\ntrain: {seed: 2020-13-45}\n", "CONFIG", "month must be"),  # ValueError from PyYAML
     (b"base: paper_sim\ntrain: {critic_lr: 1" + b"0" * 400 + b"}\n", "train.critic_lr", "finite"),  # OverflowError

@@ -58,7 +58,7 @@ from jax import Array
 from covg_jax.control import adp, controller as ctl
 from covg_jax.sim import episode as sim
 from covg_jax.learn.checkpoint import Checkpointer, CheckpointError
-from covg_jax.config import Config, ConfigError, _key_name, config_to_dict, parse_yaml, replace as cfg_replace, resolve_config
+from covg_jax.config import Config, ConfigError, _key_name, config_to_dict, read_yaml_file, replace as cfg_replace, resolve_config
 from covg_jax.model.scene import Scene
 from covg_jax.sim.sweep import make_scenes
 
@@ -191,14 +191,7 @@ def load_train_config(path: str | Path) -> tuple[Config, TrainConfig, dict]:
     p = Path(path)
     if not p.exists():
         raise ConfigError("CONFIG", str(path), "training config file not found")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError("CONFIG", str(path), f"cannot be read as UTF-8 text: {exc}") from None
-    try:
-        raw = parse_yaml(text, str(path))
-    except ConfigError as exc:
-        raise ConfigError("CONFIG", str(path), f"not valid YAML: {exc.reason}") from None
+    raw = read_yaml_file(p, "CONFIG")
     if not isinstance(raw, dict):
         raise ConfigError("CONFIG", str(path), "must be a mapping with base / overrides / train")
     unknown = set(raw) - {"base", "overrides", "train"}

@@ -11,9 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import yaml
 
-from covg_jax.config import ConfigError, build_dataclass, config_to_dict, rule_field as _f
+from covg_jax.config import ConfigError, build_dataclass, config_to_dict, read_yaml_file, rule_field as _f
 
 
 @dataclass(frozen=True)
@@ -168,11 +167,7 @@ def load_paper_b(name_or_path: str | Path | None = None) -> PaperBConfig:
         p = Path(name_or_path)
     if not p.exists():
         raise ConfigError("config", str(name_or_path), "no such file (expected a YAML path or 'paper_b')")
-    try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError("config", str(p), f"not valid YAML: {exc}") from None
-    return config_from_dict(data)
+    return config_from_dict(read_yaml_file(p, "config"))
 
 
 def replace(cfg: PaperBConfig, **dotted) -> PaperBConfig:
