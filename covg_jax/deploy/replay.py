@@ -159,6 +159,7 @@ def write_replay(out: str | Path, data: BagData, res: ReplayResult, controller) 
 
 
 def _replay_figures(out: Path, res: ReplayResult, err: np.ndarray, ok: np.ndarray) -> None:
+    from covg_jax.sim import plots
     from covg_jax.sim.plots import plt
 
     t = res.t_s - (res.t_s[0] if len(res.t_s) else 0.0)
@@ -173,9 +174,7 @@ def _replay_figures(out: Path, res: ReplayResult, err: np.ndarray, ok: np.ndarra
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("replayed bag: feature error")
-    fig.tight_layout()
-    fig.savefig(out / "error.png", dpi=100)
-    plt.close(fig)
+    plots.save(fig, out / "error.png", 100)
     fig, axs = plt.subplots(4, 1, figsize=(8, 7), sharex=True)
     for i, name in enumerate(("v (m/s)", "omega (rad/s)", "psi_dot (rad/s)", "phi_dot (rad/s)")):
         axs[i].plot(t, res.u[:, i], lw=1.2, label="replayed")
@@ -186,6 +185,4 @@ def _replay_figures(out: Path, res: ReplayResult, err: np.ndarray, ok: np.ndarra
     axs[0].legend(fontsize=8)
     axs[-1].set_xlabel("t (s)")
     fig.suptitle("commands")
-    fig.tight_layout()
-    fig.savefig(out / "commands.png", dpi=100)
-    plt.close(fig)
+    plots.save(fig, out / "commands.png", 100)

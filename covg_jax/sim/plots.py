@@ -20,6 +20,15 @@ from covg_jax.model.scene import Scene, target_points_at  # noqa: E402
 
 
 @functools.partial(jax.jit, static_argnums=2)
+
+def save(fig, path, dpi: int = 100) -> Path:
+    """Lay out, write and close a figure; returns the path (every figure of the package ends here)."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return Path(path)
+
+
 def _scan(scene: Scene, base_pose, lidar_cfg) -> lidar.LidarScan:
     """The noise-free scan as one jitted program (op by op it compiled ~150 tiny programs, ~8 s)."""
     return lidar.scan(scene, base_pose, lidar_cfg, None)
@@ -158,10 +167,7 @@ def sweep_figures(cfg: Config, scenes: Scene, trajs, metrics, out_dir: str | Pat
         if not shared_obstacles:
             ax.set_title(f"scene {i}", fontsize=8)
     fig.suptitle(f"{cfg.controller.name}: trajectories (o start, * goal, red target)", fontsize=10)
-    fig.tight_layout()
-    paths.append(out_dir / "trajectories.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(save(fig, out_dir / "trajectories.png", 100))
 
     err = np.asarray(metrics.rms_px_t)
     valid = np.asarray(metrics.valid, bool)
@@ -180,10 +186,7 @@ def sweep_figures(cfg: Config, scenes: Scene, trajs, metrics, out_dir: str | Pat
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     ax.set_title(f"{cfg.controller.name}: visual error over {int(valid.sum())} scenes")
-    fig.tight_layout()
-    paths.append(out_dir / "error_bands.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(save(fig, out_dir / "error_bands.png", 100))
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
     clr = np.asarray(metrics.min_clearance_m)[valid]
@@ -196,10 +199,7 @@ def sweep_figures(cfg: Config, scenes: Scene, trajs, metrics, out_dir: str | Pat
     r = np.asarray(metrics.rmse_px)[valid]
     a2.hist(r[np.isfinite(r)], bins=30, color="tab:purple", alpha=0.8)
     a2.set_xlabel("visual RMSE (px)")
-    fig.tight_layout()
-    paths.append(out_dir / "histograms.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(save(fig, out_dir / "histograms.png", 100))
     return paths
 
 
@@ -230,10 +230,7 @@ def run_figures(cfg: Config, scene: Scene, traj, out_dir: str | Path) -> list[Pa
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title("top-down trajectory")
-    fig.tight_layout()
-    paths.append(out_dir / "trajectory.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(save(fig, out_dir / "trajectory.png", 100))
 
     err = np.sqrt(np.mean((S - np.asarray(scene.s_star)) ** 2, axis=1))
     fig, ax = plt.subplots(figsize=(7, 3.5))
@@ -243,10 +240,7 @@ def run_figures(cfg: Config, scene: Scene, traj, out_dir: str | Path) -> list[Pa
     ax.set_ylabel("RMS feature error (px)")
     ax.grid(alpha=0.3)
     ax.set_title("visual servoing error")
-    fig.tight_layout()
-    paths.append(out_dir / "error.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(save(fig, out_dir / "error.png", 100))
 
     fig, ax = plt.subplots(figsize=(7, 5.5))
     draw_image(ax, cfg, S[-1], np.asarray(scene.s_star))
@@ -255,10 +249,7 @@ def run_figures(cfg: Config, scene: Scene, traj, out_dir: str | Path) -> list[Pa
         ax.plot(uv[:, k, 0], uv[:, k, 1], lw=1)
     ax.set_title("feature tracks in the image")
     ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    paths.append(out_dir / "features.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(save(fig, out_dir / "features.png", 100))
 
     th_ref = np.asarray(info.theta_ref)[: n - 1]
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
@@ -275,10 +266,7 @@ def run_figures(cfg: Config, scene: Scene, traj, out_dir: str | Path) -> list[Pa
     a2.set_xlabel("time (s)")
     a2.legend(fontsize=8)
     a2.grid(alpha=0.3)
-    fig.tight_layout()
-    paths.append(out_dir / "pose_heading.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(save(fig, out_dir / "pose_heading.png", 100))
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     ax.plot(t, X[:, 3], label="pan psi")
@@ -288,10 +276,7 @@ def run_figures(cfg: Config, scene: Scene, traj, out_dir: str | Path) -> list[Pa
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     ax.set_title("gimbal angles")
-    fig.tight_layout()
-    paths.append(out_dir / "gimbal.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(save(fig, out_dir / "gimbal.png", 100))
     return paths
 
 
@@ -339,7 +324,5 @@ def worst_episodes(cfg: Config, scenes: Scene, trajs, titles: list[str], out: st
         ax.set_title(titles[i], fontsize=8)
     fig.suptitle(header or f"{cfg.controller.name}: worst episodes (failures first; purple dashed: heading reference)",
                  fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
+    save(fig, out, 100)
     return out

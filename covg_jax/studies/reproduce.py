@@ -185,9 +185,7 @@ def simulation(out: Path, steps: int | None = None, methods=SIM_METHODS, dtype=j
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title("Paper A Fig. 3a (reproduced): trajectories on the paper scene")
-    fig.tight_layout()
-    fig.savefig(out / "fig3a_trajectories.png", dpi=110)
-    plt.close(fig)
+    plots.save(fig, out / "fig3a_trajectories.png", 110)
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for name, (cfg, scene, traj, n, err_n) in trajs.items():
@@ -201,9 +199,7 @@ def simulation(out: Path, steps: int | None = None, methods=SIM_METHODS, dtype=j
         a.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle("Paper A Fig. 3b (reproduced): visual error versus time")
-    fig.tight_layout()
-    fig.savefig(out / "fig3b_error.png", dpi=110)
-    plt.close(fig)
+    plots.save(fig, out / "fig3b_error.png", 110)
     return {"table": results, "markdown": table}
 
 
@@ -295,7 +291,7 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
         base = replace(base, **{"sim.steps": steps})
     sc = sweep.make_scenes(base, scenes, seed, fixed=False, dtype=dtype)
     keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 2), scenes)
-    from covg_jax.sim import scoring
+    from covg_jax.sim import plots, scoring
 
     results, rows = {}, []
     per_scene = {}
@@ -362,9 +358,7 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
     ax.set_title(f"Randomized comparison on {scenes} scenes ({1 / base.sim.dt:.0f} Hz, H = {base.controller.horizon}, {base.sim.steps * base.sim.dt:.0f} s)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    fig.savefig(out / "random_rates.png", dpi=110)
-    plt.close(fig)
+    plots.save(fig, out / "random_rates.png", 110)
     return {"table": results, "markdown": table}
 
 
