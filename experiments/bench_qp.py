@@ -36,6 +36,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from benchtime import time_calls  # experiments/benchtime.py (the script folder is on sys.path)
 
 jax.config.update("jax_enable_x64", True)
 
@@ -107,13 +108,7 @@ def problems(args, cfg):
 
 
 def timed(fn, *a, repeats=3):
-    jax.block_until_ready(fn(*a))
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*a))
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    return float(np.median(time_calls(fn, *a, repeats=repeats)))
 
 
 def accuracy(H, f, C, d, x, refs):

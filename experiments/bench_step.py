@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from benchtime import time_calls  # experiments/benchtime.py (the script folder is on sys.path)
 
 jax.config.update("jax_enable_x64", True)
 
@@ -29,13 +29,7 @@ from covg_jax.model.scene import scene_from_config  # noqa: E402
 
 
 def median_ms(fn, args, repeats):
-    jax.block_until_ready(fn(*args))  # compile + warm
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
+    times = time_calls(fn, *args, repeats=repeats, warmup=2)  # compile + warm
     return 1e3 * float(np.median(times)), 1e3 * float(np.percentile(times, 99))
 
 
