@@ -19,8 +19,6 @@ from covg_jax.config import Config  # noqa: E402
 from covg_jax.model.scene import Scene, target_points_at  # noqa: E402
 
 
-@functools.partial(jax.jit, static_argnums=2)
-
 def save(fig, path, dpi: int = 100) -> Path:
     """Lay out, write and close a figure; returns the path (every figure of the package ends here)."""
     fig.tight_layout()
@@ -29,6 +27,7 @@ def save(fig, path, dpi: int = 100) -> Path:
     return Path(path)
 
 
+@functools.partial(jax.jit, static_argnums=2)
 def _scan(scene: Scene, base_pose, lidar_cfg) -> lidar.LidarScan:
     """The noise-free scan as one jitted program (op by op it compiled ~150 tiny programs, ~8 s)."""
     return lidar.scan(scene, base_pose, lidar_cfg, None)
