@@ -71,14 +71,32 @@ def _dtype(args):
     return jnp.float32
 
 
+def _join(args) -> None:
+    """Join a multi-process run when asked (flags or COVG_* environment; covg_jax.distributed)."""
+    from covg_jax import distributed as dist
+
+    dist.initialize(dist.settings_from(args.coordinator, args.num_processes, args.process_id, args.distributed_timeout))
+
+
+def _distributed_args(p) -> None:
+    g = p.add_argument_group("across processes (docs/scaling.md; the same from COVG_COORDINATOR, COVG_NUM_PROCESSES, "
+                             "COVG_PROCESS_ID, COVG_DISTRIBUTED_TIMEOUT)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="address of process 0 (jax.distributed)")
+    g.add_argument("--num-processes", type=int, default=None, metavar="N", help="processes in the run (default 1)")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's id in [0, N)")
+    g.add_argument("--distributed-timeout", type=int, default=None, metavar="S",
+                   help="seconds to wait for every process to join, and for a silent one before stopping (default 180)")
+
+
 def _cmd_sweep(args) -> int:
+    cfg = resolve_config(args.config)
+    if args.scenes < 1:
+        raise ConfigError("--scenes", args.scenes, "must be >= 1")
+    _join(args)  # before anything touches the XLA backend (module-level constants do, on import)
     from covg_jax.control import controllers
     from covg_jax.sim import sweep
     from covg_jax.config import replace
 
-    cfg = resolve_config(args.config)
-    if args.scenes < 1:
-        raise ConfigError("--scenes", args.scenes, "must be >= 1")
     if args.bag_episodes < 0:
         raise ConfigError("--bag-episodes", args.bag_episodes, "must be >= 0")
     if args.steps is not None:
@@ -90,6 +108,13 @@ def _cmd_sweep(args) -> int:
         progress=not args.no_progress, plot_episodes=args.plot_episodes, params="untrained" if args.untrained else None,
         bag_episodes=args.bag_episodes,
     )
+    from covg_jax import distributed as dist
+
+    if not dist.is_writer():
+        import jax
+
+        print(f"process {jax.process_index()}: done (process 0 writes {args.out})")
+        return 0
     print(json.dumps(summary, indent=2))
     print(f"wrote {args.out}/per_scene.csv, summary.json and figures")
     return 0
@@ -280,6 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--bag-episodes", type=int, default=0, metavar="N",
                    help="also write the first N episodes as ROS 2 bags in OUT/bags/ (docs/bags.md)")
     w.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _distributed_args(w)
     w.set_defaults(func=_cmd_sweep)
 
     r = sub.add_parser("run", help="one episode of the configured scene, with figures")
@@ -355,6 +381,19 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted: no outputs written", file=sys.stderr)
         return 130
+    except RuntimeError as exc:
+        from covg_jax.distributed import DistributedError
+
+        if not isinstance(exc, DistributedError):
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        sys.stderr.flush()
+        sys.stdout.flush()
+        import os
+
+        # skip the interpreter's exit handlers: jax.distributed's shutdown barrier would wait for
+        # the lost process and then abort this one
+        os._exit(3)
 
 
 if __name__ == "__main__":

@@ -49,6 +49,7 @@ import numpy as np
 from flax import struct
 from jax import Array
 
+from covg_jax import distributed as dist
 from covg_jax.model import camera, kinematics as kin, lidar, system as system_mod
 from covg_jax.control import controller as ctl
 from covg_jax.config import Config
@@ -614,32 +615,48 @@ def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None
     cost = timings if timings is not None else {}
     cost.update(compile_s=0.0, run_s=0.0, segments_run=0, segments_skipped=0, simulated_scene_steps=0)
     parts = []
+    # across processes (covg_jax.distributed): host inputs become global arrays over the mesh of
+    # every process's devices, outputs are gathered to every process
+    glob = mesh is not None and not all(d.process_index == jax.process_index() for d in mesh.devices.flat)
+    Ps = jax.sharding.PartitionSpec
+    shard = jax.sharding.NamedSharding(mesh, Ps("scenes")) if glob else None
+    repl = jax.sharding.NamedSharding(mesh, Ps()) if glob else None
+    on = (lambda tree, sh: jax.tree_util.tree_map(lambda a: dist.to_global(a, sh), tree)) if glob else (lambda tree, sh: tree)  # noqa: E731
+    host = dist.to_host if glob else np.asarray
+    params_g = on(params, repl)
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
         t_chunk, c_chunk = time.perf_counter(), cost["compile_s"]
         sl = lambda a: a[start:stop]  # noqa: E731
-        sc = pad_to(jax.tree_util.tree_map(sl, scenes), chunk)
-        ks = pad_to(sl(keys), chunk)
-        fs = None if faults is None else pad_to(jax.tree_util.tree_map(sl, faults), chunk)
-        args = (params, sc, ks, fs)
-        sc_f, head, carry = _compiled(fns.init, args, cost)(*args)
-        outs = []
-        for j in range(fns.n_seg):
-            seg_args = (params, sc_f, ks, fs, carry, np.int32(j * fns.seg))
-            carry, o = _compiled(fns.segment, seg_args, cost)(*seg_args)
-            outs.append(o)
-            ended = bool(np.all(np.asarray(carry[3].done)))  # waits for the segment
-            skip = fns.n_seg - 1 - j if ended else 0
-            cost["segments_run"] += 1
-            cost["segments_skipped"] += skip
-            cost["simulated_scene_steps"] += chunk * fns.seg
-            if progress is not None:
-                progress(start * steps + (stop - start) * (steps if skip else min((j + 1) * fns.seg, steps)), n * steps)
-            if skip:
-                outs += [_compiled(fns.skipped, (o,), cost)(o)] * skip
-                break
-        m_args = (sc_f, head, carry, outs)
-        out = _compiled(fns.metrics, m_args, cost)(*m_args)
-        parts.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[: stop - start], out))
+        sc = on(pad_to(jax.tree_util.tree_map(sl, scenes), chunk), shard)
+        ks = on(pad_to(sl(keys), chunk), shard)
+        fs = None if faults is None else on(pad_to(jax.tree_util.tree_map(sl, faults), chunk), shard)
+        args = (params_g, sc, ks, fs)
+        try:
+            sc_f, head, carry = _compiled(fns.init, args, cost)(*args)
+            outs = []
+            for j in range(fns.n_seg):
+                seg_args = (params_g, sc_f, ks, fs, carry, on(np.int32(j * fns.seg), repl))
+                carry, o = _compiled(fns.segment, seg_args, cost)(*seg_args)
+                outs.append(o)
+                ended = bool(np.all(host(carry[3].done)))  # waits for the segment
+                skip = fns.n_seg - 1 - j if ended else 0
+                cost["segments_run"] += 1
+                cost["segments_skipped"] += skip
+                cost["simulated_scene_steps"] += chunk * fns.seg
+                if progress is not None:
+                    progress(start * steps + (stop - start) * (steps if skip else min((j + 1) * fns.seg, steps)), n * steps)
+                if skip:
+                    outs += [_compiled(fns.skipped, (o,), cost)(o)] * skip
+                    break
+            m_args = (sc_f, head, carry, outs)
+            out = _compiled(fns.metrics, m_args, cost)(*m_args)
+            parts.append(jax.tree_util.tree_map(lambda a: host(a)[: stop - start], out))
+        except dist.DistributedError:
+            raise
+        except Exception as e:  # noqa: BLE001 - a collective that failed because a process died
+            if glob:
+                raise dist.lost(e) from None
+            raise
         cost["run_s"] += time.perf_counter() - t_chunk - (cost["compile_s"] - c_chunk)
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)

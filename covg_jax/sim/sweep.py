@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from covg_jax import distributed as dist
 from covg_jax.control import controller as ctl
 from covg_jax.control import controllers
 from covg_jax.sim import episode as sim
@@ -194,7 +195,8 @@ def run_sweep(
     mesh = sim.scene_mesh() if mesh is None else mesh
     timings: dict = {}
     bar = None
-    if progress:
+    writer = dist.is_writer()  # across processes (covg_jax.distributed) only process 0 reports and writes
+    if progress and writer:
         from tqdm import tqdm
 
         bar = tqdm(total=scenes * cfg.sim.steps, unit="scene-step", unit_scale=True, desc=f"{cfg.controller.name} sweep")
@@ -213,6 +215,9 @@ def run_sweep(
     timings["wall_s"] = time.perf_counter() - t_start
     summary = summarize(cfg, metrics, seed, timings, mesh.size)
     summary["params"] = params_source
+    summary["processes"] = dist.process_count()
+    if not writer:
+        return summary
     from covg_jax.sim import scoring
 
     extra: dict = {}

@@ -1,0 +1,214 @@
+"""Sweeps across processes and hosts on JAX's own distributed runtime (docs/scaling.md).
+
+    s = settings_from(args_or_None)     # --coordinator/--num-processes/--process-id, or COVG_* env
+    initialize(s)                       # jax.distributed (gloo collectives on CPU), a heartbeat thread
+    x = to_global(host_array, sharding) # the same host data on every process -> one global array
+    y = to_host(global_array)           # gathered to every process (a collective)
+
+Every process builds the same scenes from the seed; a chunk is one global array over the mesh of
+every process's devices; metrics are gathered to every process and process 0 alone writes. A
+process that dies makes the next collective fail at once (gloo: connection reset); the survivors
+then name the lost process from the heartbeat counters each process keeps in the coordination
+service's key-value store, print one line and exit with status 3 (:class:`LostProcess`). A process
+that never joins makes ``initialize`` fail after ``timeout_s``. JAX's own heartbeat check
+(``heartbeat_timeout_seconds`` = ``timeout_s``) aborts any process still waiting after that.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import threading
+import time
+
+import numpy as np
+
+ENV = {"coordinator": "COVG_COORDINATOR", "num_processes": "COVG_NUM_PROCESSES", "process_id": "COVG_PROCESS_ID",
+       "timeout_s": "COVG_DISTRIBUTED_TIMEOUT"}
+DEFAULT_TIMEOUT_S = 180
+BEAT_S = 0.5  # heartbeat period of the liveness counters
+
+
+class DistributedError(RuntimeError):
+    """Joining or running across processes failed; the message is one line."""
+
+
+class LostProcess(DistributedError):
+    """A process of the run stopped (``missing``: their ids)."""
+
+    def __init__(self, msg: str, missing: tuple[int, ...]):
+        super().__init__(msg)
+        self.missing = missing
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    coordinator: str | None = None  # HOST:PORT of process 0
+    num_processes: int = 1
+    process_id: int = 0
+    timeout_s: int = DEFAULT_TIMEOUT_S
+
+    @property
+    def enabled(self) -> bool:
+        return self.num_processes > 1
+
+
+def settings_from(coordinator=None, num_processes=None, process_id=None, timeout_s=None, environ=None) -> Settings:
+    """Settings from explicit values, else the ``COVG_*`` environment variables (a cluster
+    launcher sets those; under SLURM, ``SLURM_NTASKS`` / ``SLURM_PROCID`` fill the count and the
+    id). Checked: a count >= 1, an id in [0, count), a coordinator for more than one process."""
+    env = os.environ if environ is None else environ
+
+    def pick(value, key, conv, slurm=None):
+        if value is not None:
+            return conv(value), f"--{key.replace('_', '-')}"
+        if ENV[key] in env:
+            return conv(env[ENV[key]]), ENV[key]
+        if slurm and slurm in env:
+            return conv(env[slurm]), slurm
+        return None, key
+
+    try:
+        coord, _ = pick(coordinator, "coordinator", str)
+        n, n_src = pick(num_processes, "num_processes", int, "SLURM_NTASKS")
+        pid, pid_src = pick(process_id, "process_id", int, "SLURM_PROCID")
+        t, t_src = pick(timeout_s, "timeout_s", int)
+    except ValueError as e:
+        raise DistributedError(f"distributed settings: {e}") from None
+    n = 1 if n is None else n
+    pid = 0 if pid is None else pid
+    t = DEFAULT_TIMEOUT_S if t is None else t
+    if n < 1:
+        raise DistributedError(f"{n_src}: {n} processes; need at least 1")
+    if not 0 <= pid < n:
+        raise DistributedError(f"{pid_src}: process id {pid} outside [0, {n})")
+    if t < 1:
+        raise DistributedError(f"{t_src}: timeout {t} s; need at least 1")
+    if n > 1 and not coord:
+        raise DistributedError(f"{n} processes need a coordinator: --coordinator HOST:PORT (or {ENV['coordinator']})")
+    return Settings(coord, n, pid, t)
+
+
+_STATE: dict = {}
+
+
+def initialize(s: Settings) -> None:
+    """Join the run (no-op for one process): gloo CPU collectives, ``jax.distributed.initialize``
+    with ``s.timeout_s`` for joining and for JAX's heartbeats, then a daemon thread that advances
+    this process's liveness counter."""
+    if not s.enabled or _STATE.get("settings") == s:
+        return
+    import jax
+
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        jax.distributed.initialize(coordinator_address=s.coordinator, num_processes=s.num_processes, process_id=s.process_id,
+                                   initialization_timeout=s.timeout_s, heartbeat_timeout_seconds=s.timeout_s)
+    except Exception as e:  # noqa: BLE001 - every way joining fails
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+        raise DistributedError(f"process {s.process_id} of {s.num_processes}: could not join the run at {s.coordinator} within "
+                               f"{s.timeout_s} s ({first})") from None
+    _STATE["settings"] = s
+    _STATE["client"] = client = _client()
+    stop = threading.Event()
+    _STATE["stop"] = stop
+
+    def beat():
+        k = 0
+        while not stop.is_set():
+            k += 1
+            try:
+                client.key_value_set(f"covg/beat/{s.process_id}", str(k), allow_overwrite=True)
+            except Exception:  # noqa: BLE001 - the coordinator is gone: the next collective reports it
+                return
+            stop.wait(BEAT_S)
+
+    threading.Thread(target=beat, name="covg-heartbeat", daemon=True).start()
+
+
+def _client():
+    from jax._src import distributed as jd
+
+    return jd.global_state.client
+
+
+def process_count() -> int:
+    import jax
+
+    return jax.process_count()
+
+
+def is_writer() -> bool:
+    """Whether this process writes outputs (process 0)."""
+    import jax
+
+    return jax.process_index() == 0
+
+
+def multi() -> bool:
+    return process_count() > 1
+
+
+def missing_processes(wait_s: float = 3 * BEAT_S + 1.0) -> tuple[int, ...]:
+    """Processes whose liveness counter does not advance within ``wait_s`` (all others when the
+    coordination service itself is gone: then process 0, which hosts it, is named)."""
+    s = _STATE.get("settings")
+    client = _STATE.get("client")
+    if s is None or client is None:
+        return ()
+    others = [i for i in range(s.num_processes) if i != s.process_id]
+
+    def read():
+        out = {}
+        for i in others:
+            try:
+                out[i] = client.key_value_try_get(f"covg/beat/{i}")
+            except Exception as e:  # noqa: BLE001
+                if "NOT_FOUND" in str(e) or "not found" in str(e).lower():
+                    out[i] = None
+                else:
+                    raise
+        return out
+
+    try:
+        a = read()
+        time.sleep(wait_s)
+        b = read()
+    except Exception:  # noqa: BLE001 - no coordination service: its host, process 0, is gone
+        return (0,) if s.process_id != 0 else tuple(others)
+    return tuple(i for i in others if a[i] == b[i])
+
+
+def lost(exc: BaseException) -> LostProcess:
+    """The one-line error for a failed collective: which process stopped, and the cause."""
+    s = _STATE.get("settings") or Settings()
+    gone = missing_processes()
+    first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+    who = ", ".join(str(i) for i in gone) if gone else "unknown"
+    return LostProcess(f"process {s.process_id} of {s.num_processes}: lost process {who} ({first}); stopping, no outputs written",
+                       gone)
+
+
+def to_global(x, sharding):
+    """``x`` (host data, the same on every process) as a global array of ``sharding``; unchanged
+    when the sharding is addressable from this process alone."""
+    import jax
+
+    if sharding is None or sharding.is_fully_addressable or isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return x
+    a = np.asarray(x)
+    return jax.make_array_from_callback(a.shape, sharding, lambda idx: a[idx])
+
+
+def to_host(x) -> np.ndarray:
+    """A (possibly global) array as one numpy array on every process (a collective when global)."""
+    import jax
+
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        try:
+            return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+        except Exception as e:  # noqa: BLE001 - a peer died: name it
+            raise lost(e) from None
+    return np.asarray(x)
