@@ -101,13 +101,27 @@ def initialize(s: Settings) -> None:
     import jax
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    others = [i for i in range(s.num_processes) if i != s.process_id]
+    msg = (f"process {s.process_id} of {s.num_processes}: could not join the run at {s.coordinator} within {s.timeout_s} s "
+           f"(process{'es' if len(others) > 1 else ''} {', '.join(map(str, others))} did not join, or the coordinator is unreachable)")
+
+    def give_up():  # JAX's own join timeout aborts the process (SIGABRT, a stack trace): stop first, in one line
+        import sys
+
+        print(f"error: {msg}", file=sys.stderr, flush=True)
+        os._exit(3)
+
+    timer = threading.Timer(s.timeout_s, give_up)
+    timer.daemon = True
+    timer.start()
     try:
         jax.distributed.initialize(coordinator_address=s.coordinator, num_processes=s.num_processes, process_id=s.process_id,
-                                   initialization_timeout=s.timeout_s, heartbeat_timeout_seconds=s.timeout_s)
+                                   initialization_timeout=s.timeout_s + 60, heartbeat_timeout_seconds=s.timeout_s)
     except Exception as e:  # noqa: BLE001 - every way joining fails
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
-        raise DistributedError(f"process {s.process_id} of {s.num_processes}: could not join the run at {s.coordinator} within "
-                               f"{s.timeout_s} s ({first})") from None
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
+        raise DistributedError(f"{msg}: {first}") from None
+    finally:
+        timer.cancel()
     _STATE["settings"] = s
     _STATE["client"] = client = _client()
     stop = threading.Event()
