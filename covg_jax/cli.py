@@ -241,7 +241,6 @@ def _cmd_reproduce(args) -> int:
 
 
 def _cmd_robustness(args) -> int:
-    from covg_jax.studies import robustness
     from covg_jax.config import replace
 
     cfg = resolve_config(args.config)
@@ -268,7 +267,13 @@ def _cmd_robustness(args) -> int:
         over["robustness.reduced_rate"] = False
     if over:
         cfg = replace(cfg, **over)  # validated: errors name robustness.<field>
+    _join(args)  # before anything touches the XLA backend
+    from covg_jax import distributed as dist
+    from covg_jax.studies import robustness
+
     summary = robustness.run_robustness(cfg, args.out, progress=not args.no_progress)
+    if not dist.is_writer():
+        return 0
     print(f"wrote {args.out}: report.md, results.json/csv, per_episode.csv, tables and figures "
           f"({summary['timing']['total_s']:.0f} s)")
     return 0
@@ -361,6 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--scene-set", choices=("random", "fixed"), default=None, help="robustness.scene_set")
     b.add_argument("--full-rate", action="store_true", help="the config's own dt and horizon (robustness.reduced_rate: false)")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _distributed_args(b)
     b.set_defaults(func=_cmd_robustness)
 
     from covg_jax import train_cli

@@ -37,6 +37,7 @@ from covg_jax.control import controllers
 from covg_jax.sim import episode as sim, sweep
 from covg_jax.sim import faults as flt
 from covg_jax.config import Config, RobustnessConfig, replace
+from covg_jax import distributed as dist
 from covg_jax.fsutil import atomic_folder
 from covg_jax.studies.reproduce import RANDOM_OVERRIDES, markdown_table, wilson
 
@@ -274,7 +275,8 @@ def run_robustness(cfg: Config, out_dir: str | Path | None = "out/robustness", r
     scenes, keys, fp = build_inputs(base, rc, cell_list, dtype)
     mesh = sim.scene_mesh() if mesh is None else mesh
     bar = None
-    if progress:
+    writer = dist.is_writer()  # across processes (covg_jax.distributed) only process 0 reports and writes
+    if progress and writer:
         from tqdm import tqdm
 
         bar = tqdm(total=total * len(rc.methods) * base.sim.steps, unit="scene-step", unit_scale=True, desc="robustness")
@@ -303,7 +305,8 @@ def run_robustness(cfg: Config, out_dir: str | Path | None = "out/robustness", r
         "nominal": dataclasses.asdict(rc.nominal), "params": params_source, "dtype": jnp.dtype(dtype).name,
     }
     summary = {"settings": settings, "timing": {"methods": timing, "total_s": wall}, "methods": results}
-    if out_dir is None:
+    settings["processes"] = dist.process_count()
+    if out_dir is None or not writer:
         return summary
     with atomic_folder(out_dir) as partial:
         write_episodes(partial / "per_episode.csv", cell_list, per_method, rc.scenes, rc)
