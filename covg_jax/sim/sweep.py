@@ -215,7 +215,8 @@ def run_sweep(
     timings["wall_s"] = time.perf_counter() - t_start
     summary = summarize(cfg, metrics, seed, timings, mesh.size)
     summary["params"] = params_source
-    summary["processes"] = dist.process_count()
+    if dist.process_count() > 1:  # (a single-process summary.json is unchanged)
+        summary["processes"] = dist.process_count()
     if not writer:
         return summary
     from covg_jax.sim import scoring

@@ -305,7 +305,8 @@ def run_robustness(cfg: Config, out_dir: str | Path | None = "out/robustness", r
         "nominal": dataclasses.asdict(rc.nominal), "params": params_source, "dtype": jnp.dtype(dtype).name,
     }
     summary = {"settings": settings, "timing": {"methods": timing, "total_s": wall}, "methods": results}
-    settings["processes"] = dist.process_count()
+    if dist.process_count() > 1:
+        settings["processes"] = dist.process_count()
     if out_dir is None or not writer:
         return summary
     with atomic_folder(out_dir) as partial:
