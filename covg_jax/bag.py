@@ -14,10 +14,13 @@ bag's log time, ns); the replay uses log times, i.e. receive times, as the ROS 2
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
 import math
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -198,9 +201,29 @@ class BagWriter:
         self.close()
 
 
+@contextlib.contextmanager
+def staged_path(path: str | Path):
+    """A fresh path (rosbags writes only new folders) in a hidden folder beside ``path``; when the
+    block ends without error it replaces ``path`` in one rename (``fsutil.swap_into_place``), the
+    bag's ``.mcap`` keeping the name of ``path``. Nothing is left behind on an error."""
+    from covg_jax.fsutil import swap_into_place
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    stage = path.parent / f".{path.name}.bag-partial-{os.getpid()}"
+    shutil.rmtree(stage, ignore_errors=True)
+    stage.mkdir()
+    try:
+        yield stage / path.name
+        swap_into_place(stage / path.name, path)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
 def write_episode_bag(path: str | Path, cfg, scene, traj, obs, extra_custom: dict | None = None) -> dict:
     """One simulated episode (``sim.rollout``'s trajectory ``traj`` and the observations its
-    controller received, ``sim.episode_observations``) as a rosbag2 at ``path`` (must not exist).
+    controller received, ``sim.episode_observations``) as a rosbag2 at ``path``, written beside it
+    and swapped into place in one rename (an existing bag there is replaced; an error leaves it).
 
     Per active step k at t = k dt: the four inputs (the features with NaN where not seen, the scan,
     the gimbal encoders, the odometry), the commands the controller sent at that step and its
@@ -231,8 +254,7 @@ def write_episode_bag(path: str | Path, cfg, scene, traj, obs, extra_custom: dic
               "controller": cfg.controller.name, "config": yaml.safe_dump(config_to_dict(cfg), sort_keys=False)}
     custom.update(extra_custom or {})
     counts: dict = {}
-    path = Path(path)
-    with BagWriter(path, custom=custom) as w:
+    with staged_path(path) as tmp, BagWriter(tmp, custom=custom) as w:
         def add(role, t, msg):
             w.add(role, t, msg)
             counts[TOPICS[role]] = counts.get(TOPICS[role], 0) + 1
@@ -309,9 +331,8 @@ def _mcap_files(path: Path) -> tuple[list[Path], dict]:
                         custom[k[5:]] = v
         except BagError:
             raise
-        except Exception as e:  # a damaged metadata.yaml: fall back to the .mcap files beside it
+        except Exception:  # noqa: BLE001 - a damaged metadata.yaml: fall back to the .mcap files beside it
             files, custom = [], {}
-            _ = e
     if not files or not all(f.exists() for f in files):
         files = sorted(path.glob("*.mcap"))
     if not files:

@@ -144,16 +144,10 @@ def _cmd_run(args) -> int:
         from pathlib import Path
 
         from covg_jax import bag
-        from covg_jax.fsutil import atomic_folder
 
         obs = sim.episode_observations(cfg, scene, key, traj)
         dest = Path(args.bag)
-        with atomic_folder(dest, "bag-partial") as tmp:  # rosbags writes a new folder: inside the partial one
-            bag.write_episode_bag(tmp / dest.name, cfg, scene, traj, obs, {"seed": args.seed})
-        inner = dest / dest.name
-        for f in inner.iterdir():  # the bag folder itself at DIR (metadata.yaml + .mcap)
-            f.rename(dest / f.name)
-        inner.rmdir()
+        bag.write_episode_bag(dest, cfg, scene, traj, obs, {"seed": args.seed})  # replaced in one rename
         paths.append(dest)
     outcome = sim.REASONS[int(m.reason)]
     print(json.dumps({
