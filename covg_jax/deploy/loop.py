@@ -42,11 +42,14 @@ class LoopCore:
     def on_odom(self, x: float, y: float, theta: float):
         self.pose = np.asarray([x, y, theta], float)
 
+    def fresh(self, now: float) -> bool:
+        """Whether the newest features are recent enough at ``now`` to count as seen."""
+        return self.stamp is not None and 0.0 <= now - self.stamp <= self.max_feature_age
+
     def tick(self, now: float):
         """Returns ``(u, status)``: ``u = [v, omega, psi_dot, phi_dot]`` for the clock time ``now`` (s)."""
-        fresh = self.stamp is not None and 0.0 <= now - self.stamp <= self.max_feature_age
         u = self.ctl.step(
-            self.pixels if fresh else None,
+            self.pixels if self.fresh(now) else None,
             self.gimbal if self.gimbal is not None else (np.nan, np.nan),
             timestamp=now,
             base_pose=self.pose if self.pose is not None else (np.nan, np.nan, np.nan),

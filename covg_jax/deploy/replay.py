@@ -62,30 +62,29 @@ def replay(data: BagData, controller, dt: float | None = None, max_feature_age: 
     lat = np.zeros(N)
     levels, reasons = [], []
     U_rec = np.full((N, 4), np.nan) if has_cmd else None
+    def feature(i):
+        v = np.asarray(sr["features"].values[i], float)
+        core.on_features(v if v.shape == (8,) else np.full(8, np.nan), sr["features"].t_ns[i] * 1e-9)
+
+    def scan(i):
+        r = sr["scan"].values[i]["ranges"]
+        core.on_scan(r if len(r) == n_beams else None)
+
+    feed = {"features": feature, "scan": scan, "joints": lambda i: core.on_joints(*sr["joints"].values[i]),
+            "odom": lambda i: core.on_odom(*sr["odom"].values[i])}
     last = {r: -1 for r in INPUTS}
     for k, tk in enumerate(ticks):
         now = tk * 1e-9
-        i = idx["features"][k]
-        if i >= 0 and i != last["features"]:
-            v = np.asarray(sr["features"].values[i], float)
-            core.on_features(v if v.shape == (8,) else np.full(8, np.nan), sr["features"].t_ns[i] * 1e-9)
-        i = idx["scan"][k]
-        if i >= 0 and i != last["scan"]:
-            r = sr["scan"].values[i]["ranges"]
-            core.on_scan(r if len(r) == n_beams else None)
-        i = idx["joints"][k]
-        if i >= 0 and i != last["joints"]:
-            core.on_joints(*sr["joints"].values[i])
-        i = idx["odom"][k]
-        if i >= 0 and i != last["odom"]:
-            core.on_odom(*sr["odom"].values[i])
-        last = {r: idx[r][k] for r in INPUTS}
+        for r in INPUTS:  # each input's newest message, handed over once
+            i = idx[r][k]
+            if i >= 0 and i != last[r]:
+                feed[r](i)
+            last[r] = i
         a = time.perf_counter()
         u, status = core.tick(now)
         lat[k] = time.perf_counter() - a
         U[k] = u
-        fresh = core.stamp is not None and 0.0 <= now - core.stamp <= core.max_feature_age
-        if fresh and core.pixels is not None and core.pixels.shape == (8,):
+        if core.fresh(now) and core.pixels is not None and core.pixels.shape == (8,):
             F[k] = core.pixels
         levels.append(status.level)
         reasons.append(tuple(status.reasons))
