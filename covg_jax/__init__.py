@@ -40,10 +40,7 @@ class _MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
 
     def find_spec(self, fullname, path=None, target=None):
         head, _, rest = fullname.partition(".")
-        if head != __name__:
-            return None
-        first, _, tail = rest.partition(".")
-        if first not in MOVED:
+        if head != __name__ or rest.partition(".")[0] not in MOVED:
             return None
         return importlib.util.spec_from_loader(fullname, self)
 

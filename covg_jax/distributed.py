@@ -159,10 +159,6 @@ def is_writer() -> bool:
     return jax.process_index() == 0
 
 
-def multi() -> bool:
-    return process_count() > 1
-
-
 def missing_processes(wait_s: float = 3 * BEAT_S + 1.0) -> tuple[int, ...]:
     """Processes whose liveness counter does not advance within ``wait_s`` (all others when the
     coordination service itself is gone: then process 0, which hosts it, is named)."""

@@ -621,8 +621,10 @@ def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None
     Ps = jax.sharding.PartitionSpec
     shard = jax.sharding.NamedSharding(mesh, Ps("scenes")) if glob else None
     repl = jax.sharding.NamedSharding(mesh, Ps()) if glob else None
-    on = (lambda tree, sh: jax.tree_util.tree_map(lambda a: dist.to_global(a, sh), tree)) if glob else (lambda tree, sh: tree)  # noqa: E731
     host = dist.to_host if glob else np.asarray
+
+    def on(tree, sharding):  # dist.to_global passes a tree through when its sharding is local
+        return jax.tree_util.tree_map(lambda a: dist.to_global(a, sharding), tree)
     params_g = on(params, repl)
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
