@@ -79,17 +79,25 @@ def obstacle_arrays(obstacles: tuple[ObstacleConfig, ...], max_obstacles: int, m
     return circles, cmask, polys, pmask
 
 
-def target_offset(scene: Scene, t: Array) -> Array:
-    """Displacement (3,) of the target at time t (see module docstring)."""
+def _waypoint_segment(scene: Scene, t: Array):
+    """``(n, tpad, last, t0, t1, o0, o1)``: the number of valid waypoints, their times (padding
+    pushed past any t), the last valid index, and the segment [t0, t1] with offsets o0, o1 that
+    holds t (the last one for t beyond it)."""
     times, offs, mask = scene.waypoint_times, scene.waypoint_offsets, scene.waypoint_mask
     n = jnp.sum(mask)
     big = jnp.asarray(jnp.finfo(times.dtype).max / 4, times.dtype)
     tpad = jnp.where(mask, times, big)
-    # last valid waypoint is held for t beyond it
     last = jnp.maximum(n - 1, 0)
     idx = jnp.clip(jnp.searchsorted(tpad, t, side="right") - 1, 0, jnp.maximum(last - 1, 0))
     t0, t1 = tpad[idx], tpad[jnp.minimum(idx + 1, tpad.shape[0] - 1)]
     o0, o1 = offs[idx], offs[jnp.minimum(idx + 1, offs.shape[0] - 1)]
+    return n, tpad, last, t0, t1, o0, o1
+
+
+def target_offset(scene: Scene, t: Array) -> Array:
+    """Displacement (3,) of the target at time t (see module docstring)."""
+    offs = scene.waypoint_offsets
+    n, tpad, _, t0, t1, o0, o1 = _waypoint_segment(scene, t)
     frac = jnp.clip((t - t0) / jnp.maximum(t1 - t0, 1e-9), 0.0, 1.0)
     seg = o0 + frac * (o1 - o0)
     wp = jnp.where(n >= 2, jnp.where(t <= tpad[0], offs[0], seg), jnp.where(n == 1, offs[0], 0.0))
@@ -98,14 +106,7 @@ def target_offset(scene: Scene, t: Array) -> Array:
 
 def target_velocity(scene: Scene, t: Array) -> Array:
     """Velocity (3,) of the target at time t (the derivative of :func:`target_offset`)."""
-    times, offs, mask = scene.waypoint_times, scene.waypoint_offsets, scene.waypoint_mask
-    n = jnp.sum(mask)
-    big = jnp.asarray(jnp.finfo(times.dtype).max / 4, times.dtype)
-    tpad = jnp.where(mask, times, big)
-    last = jnp.maximum(n - 1, 0)
-    idx = jnp.clip(jnp.searchsorted(tpad, t, side="right") - 1, 0, jnp.maximum(last - 1, 0))
-    t0, t1 = tpad[idx], tpad[jnp.minimum(idx + 1, tpad.shape[0] - 1)]
-    o0, o1 = offs[idx], offs[jnp.minimum(idx + 1, offs.shape[0] - 1)]
+    n, tpad, last, t0, t1, o0, o1 = _waypoint_segment(scene, t)
     inside = (n >= 2) & (t >= tpad[0]) & (t < tpad[last])
     slope = (o1 - o0) / jnp.maximum(t1 - t0, 1e-9)
     return scene.target_velocity + jnp.where(inside, slope, 0.0)
