@@ -27,6 +27,18 @@ def save(fig, path, dpi: int = 100) -> Path:
     return Path(path)
 
 
+def panel_grid(k: int, width: float, height: float):
+    """``(fig, axes)``: ``k`` panels of ``width`` x ``height`` inches, up to 4 per row, the unused
+    cells of the last row switched off."""
+    cols = min(4, max(k, 1))
+    rows = max(1, int(np.ceil(k / cols)))
+    fig, grid = plt.subplots(rows, cols, figsize=(width * cols, height * rows), squeeze=False)
+    axes = list(grid.ravel())
+    for j in range(k, len(axes)):
+        axes[j].axis("off")
+    return fig, axes
+
+
 @functools.partial(jax.jit, static_argnums=2)
 def _scan(scene: Scene, base_pose, lidar_cfg) -> lidar.LidarScan:
     """The noise-free scan as one jitted program (op by op it compiled ~150 tiny programs, ~8 s)."""
@@ -142,12 +154,7 @@ def sweep_figures(cfg: Config, scenes: Scene, trajs, metrics, out_dir: str | Pat
         axes = [ax] * k
         draw_obstacles(ax, _tree_index(scenes, 0))
     else:
-        cols = min(4, k)
-        rows = int(np.ceil(k / cols))
-        fig, grid = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.4 * rows), squeeze=False)
-        axes = list(grid.ravel())
-        for j in range(k, len(axes)):
-            axes[j].axis("off")
+        fig, axes = panel_grid(k, 3.6, 3.4)
     for i in range(k):
         sc, tr = _tree_index(scenes, i), _tree_index(trajs, i)
         ax = axes[i]
@@ -287,12 +294,7 @@ def worst_episodes(cfg: Config, scenes: Scene, trajs, titles: list[str], out: st
     goal and the target; ``titles[i]`` (reason, errors) above each panel."""
     out = Path(out)
     k = len(titles)
-    cols = min(4, max(k, 1))
-    rows = max(1, int(np.ceil(k / cols)))
-    fig, grid = plt.subplots(rows, cols, figsize=(4.0 * cols, 3.8 * rows), squeeze=False)
-    axes = list(grid.ravel())
-    for j in range(k, len(axes)):
-        axes[j].axis("off")
+    fig, axes = panel_grid(k, 4.0, 3.8)
     for i in range(k):
         sc, tr = _tree_index(scenes, i), _tree_index(trajs, i)
         ax = axes[i]
