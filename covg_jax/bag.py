@@ -62,7 +62,8 @@ def typestore():
     return get_typestore(Stores.ROS2_HUMBLE)
 
 
-def _ns(t_s: float) -> int:
+def stamp_ns(t_s: float) -> int:
+    """Seconds to integer nanoseconds (the bag's time unit)."""
     return int(round(float(t_s) * 1e9))
 
 
@@ -92,12 +93,11 @@ def _msgs(ts):
         "sensor_msgs/msg/CompressedImage", "visualization_msgs/msg/MeshFile")}
 
 
-class _Build:
+class Messages:
     """Message constructors over the ROS 2 Humble typestore (plain rosbags dataclasses)."""
 
     def __init__(self):
-        self.M = M = _msgs(typestore())
-        self.short = {k.split("/")[-1]: v for k, v in M.items()}
+        self.short = {k.split("/")[-1]: v for k, v in _msgs(typestore()).items()}
 
     def time(self, ns):
         return self.short["Time"](sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
@@ -137,7 +137,7 @@ class _Build:
         return self.short["Point"](x=float(x), y=float(y), z=float(z))
 
 
-def scene_markers(b: _Build, scene, target_points, ns_time: int):
+def scene_markers(b: Messages, scene, target_points, ns_time: int):
     """The ground truth as a MarkerArray: circles as cylinders, polygons as closed line strips,
     the target's four points as spheres (world frame ``odom``)."""
     circles = np.asarray(scene.circles)[np.asarray(scene.circle_mask, bool)]
@@ -156,7 +156,7 @@ def scene_markers(b: _Build, scene, target_points, ns_time: int):
     return b.short["MarkerArray"](markers=out)
 
 
-def status_message(b: _Build, level: int, reasons, values: dict):
+def status_message(b: Messages, level: int, reasons, values: dict):
     S = b.short
     return S["DiagnosticStatus"](level=int(level), name="covg", message=",".join(reasons) or "ok",
                                  hardware_id="covg-jax",
@@ -235,7 +235,7 @@ def write_episode_bag(path: str | Path, cfg, scene, traj, obs, extra_custom: dic
     from covg_jax.config import config_to_dict
     from covg_jax.model.lidar import beam_angles
 
-    b = _Build()
+    b = Messages()
     dt = float(cfg.sim.dt)
     n = int(np.sum(np.asarray(traj.active, bool))) or int(np.asarray(traj.u).shape[0])
     n = min(n, int(np.asarray(obs.s).shape[0]))
@@ -261,7 +261,7 @@ def write_episode_bag(path: str | Path, cfg, scene, traj, obs, extra_custom: dic
 
         every = max(int(round(MARKER_PERIOD_S / dt)), 1)
         for k in range(n):
-            t = _ns(k * dt)
+            t = stamp_ns(k * dt)
             if k % every == 0:
                 add("obstacles", t, scene_markers(b, scene, targets[k], t))
             add("features", t, b.array(np.where(np.repeat(vis[k], 2), S[k], np.nan)))

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from covg_jax.bag import INPUTS, BagData, BagWriter, Series, _Build, _ns, status_message
+from covg_jax.bag import INPUTS, BagData, BagWriter, Messages, Series, stamp_ns, status_message
 
 
 @dataclasses.dataclass
@@ -50,7 +50,7 @@ def replay(data: BagData, controller, dt: float | None = None, max_feature_age: 
     core = LoopCore(controller, max_feature_age)
     t0 = int(sr["features"].t_ns[0])
     t_end = max(int(sr[r].t_ns[-1]) for r in INPUTS if r in sr)
-    dt_ns = _ns(dt)
+    dt_ns = stamp_ns(dt)
     ticks = t0 + dt_ns * np.arange((t_end - t0) // dt_ns + 1, dtype=np.int64)
     idx = {r: _newest(sr.get(r), ticks) for r in INPUTS}
     n_beams = len(controller._scan_angles)
@@ -144,11 +144,11 @@ def write_replay(out: str | Path, data: BagData, res: ReplayResult, controller) 
                 if res.u_recorded is not None:
                     row += [f"{x:.9g}" for x in res.u_recorded[k]]
                 w.writerow(row)
-        b = _Build()
+        b = Messages()
         with BagWriter(tmp / "commands_bag", custom={"source_bag": str(data.path)}) as bw:
             lv = {"ok": 0, "degraded": 1, "safe_stop": 2}
             for k in range(len(res.t_s)):
-                t = _ns(res.t_s[k])
+                t = stamp_ns(res.t_s[k])
                 bw.add("cmd_vel", t, b.twist(res.u[k, 0], res.u[k, 1]))
                 bw.add("gimbal_cmd", t, b.array(res.u[k, 2:]))
                 bw.add("status", t, status_message(b, lv.get(res.level[k], 2), res.reasons[k], {"latency_ms": f"{ms[k]:.3f}"}))
