@@ -28,6 +28,7 @@ import sys
 
 import yaml
 
+from covg_jax import distributed as dist
 from covg_jax.config import ConfigError, config_to_dict, resolve_config
 
 
@@ -71,28 +72,11 @@ def _dtype(args):
     return jnp.float32
 
 
-def _join(args) -> None:
-    """Join a multi-process run when asked (flags or COVG_* environment; covg_jax.distributed)."""
-    from covg_jax import distributed as dist
-
-    dist.initialize(dist.settings_from(args.coordinator, args.num_processes, args.process_id, args.distributed_timeout))
-
-
-def _distributed_args(p) -> None:
-    g = p.add_argument_group("across processes (docs/scaling.md; the same from COVG_COORDINATOR, COVG_NUM_PROCESSES, "
-                             "COVG_PROCESS_ID, COVG_DISTRIBUTED_TIMEOUT)")
-    g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="address of process 0 (jax.distributed)")
-    g.add_argument("--num-processes", type=int, default=None, metavar="N", help="processes in the run (default 1)")
-    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's id in [0, N)")
-    g.add_argument("--distributed-timeout", type=int, default=None, metavar="S",
-                   help="seconds to wait for every process to join, and for a silent one before stopping (default 180)")
-
-
 def _cmd_sweep(args) -> int:
     cfg = resolve_config(args.config)
     if args.scenes < 1:
         raise ConfigError("--scenes", args.scenes, "must be >= 1")
-    _join(args)  # before anything touches the XLA backend (module-level constants do, on import)
+    dist.join(args)  # before anything touches the XLA backend (module-level constants do, on import)
     from covg_jax.control import controllers
     from covg_jax.sim import sweep
     from covg_jax.config import replace
@@ -108,7 +92,6 @@ def _cmd_sweep(args) -> int:
         progress=not args.no_progress, plot_episodes=args.plot_episodes, params="untrained" if args.untrained else None,
         bag_episodes=args.bag_episodes,
     )
-    from covg_jax import distributed as dist
 
     if not dist.is_writer():
         import jax
@@ -261,8 +244,7 @@ def _cmd_robustness(args) -> int:
         over["robustness.reduced_rate"] = False
     if over:
         cfg = replace(cfg, **over)  # validated: errors name robustness.<field>
-    _join(args)  # before anything touches the XLA backend
-    from covg_jax import distributed as dist
+    dist.join(args)  # before anything touches the XLA backend
     from covg_jax.studies import robustness
 
     summary = robustness.run_robustness(cfg, args.out, progress=not args.no_progress)
@@ -304,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--bag-episodes", type=int, default=0, metavar="N",
                    help="also write the first N episodes as ROS 2 bags in OUT/bags/ (docs/bags.md)")
     w.add_argument("--no-progress", action="store_true", help="no progress bar")
-    _distributed_args(w)
+    dist.add_arguments(w)
     w.set_defaults(func=_cmd_sweep)
 
     r = sub.add_parser("run", help="one episode of the configured scene, with figures")
@@ -360,7 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--scene-set", choices=("random", "fixed"), default=None, help="robustness.scene_set")
     b.add_argument("--full-rate", action="store_true", help="the config's own dt and horizon (robustness.reduced_rate: false)")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
-    _distributed_args(b)
+    dist.add_arguments(b)
     b.set_defaults(func=_cmd_robustness)
 
     from covg_jax import train_cli

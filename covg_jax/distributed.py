@@ -3,10 +3,13 @@
     s = settings_from(args_or_None)     # --coordinator/--num-processes/--process-id, or COVG_* env
     initialize(s)                       # jax.distributed (gloo collectives on CPU), a heartbeat thread
     x = to_global(host_array, sharding) # the same host data on every process -> one global array
+    t = replicate(tree, mesh)           # a pytree of host data -> global arrays replicated on the mesh
     y = to_host(global_array)           # gathered to every process (a collective)
 
-Every process builds the same scenes from the seed; a chunk is one global array over the mesh of
-every process's devices; metrics are gathered to every process and process 0 alone writes. A
+Sweeps: every process builds the same scenes from the seed; a chunk is one global array over the
+mesh of every process's devices; metrics are gathered to every process and process 0 alone writes.
+Training (``covg_jax.learn.train``): the learner state is replicated, each device rolls out its
+share of the windows and the gradients are reduced over the mesh inside the jitted update. A
 process that dies makes the next collective fail at once (gloo: connection reset); the survivors
 then name the lost process from the heartbeat counters each process keeps in the coordination
 service's key-value store, print one line and exit with status 3 (:class:`LostProcess`). A process
@@ -90,6 +93,29 @@ def settings_from(coordinator=None, num_processes=None, process_id=None, timeout
 
 
 _STATE: dict = {}
+
+
+def add_arguments(parser) -> None:
+    """The ``--coordinator / --num-processes / --process-id / --distributed-timeout`` flags."""
+    g = parser.add_argument_group("across processes (docs/scaling.md; the same from COVG_COORDINATOR, COVG_NUM_PROCESSES, "
+                                  "COVG_PROCESS_ID, COVG_DISTRIBUTED_TIMEOUT)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="address of process 0 (jax.distributed)")
+    g.add_argument("--num-processes", type=int, default=None, metavar="N", help="processes in the run (default 1)")
+    g.add_argument("--process-id", type=int, default=None, metavar="I", help="this process's id in [0, N)")
+    g.add_argument("--distributed-timeout", type=int, default=None, metavar="S",
+                   help="seconds to wait for every process to join, and for a silent one before stopping (default 180)")
+
+
+def join(args) -> None:
+    """Join a multi-process run when the flags of :func:`add_arguments` (or the ``COVG_*``
+    environment) ask for one; call it before anything touches the XLA backend."""
+    initialize(settings_from(args.coordinator, args.num_processes, args.process_id, args.distributed_timeout))
+
+
+def enabled() -> bool:
+    """Whether this process is part of a multi-process run."""
+    s = _STATE.get("settings")
+    return s is not None and s.enabled
 
 
 def initialize(s: Settings) -> None:
@@ -199,6 +225,16 @@ def lost(exc: BaseException) -> LostProcess:
                        gone)
 
 
+def writer_after_loss(missing: tuple[int, ...]) -> bool:
+    """Whether this process writes what must be saved after losing ``missing``: the lowest
+    surviving id (process 0 while the survivors cannot tell who stopped)."""
+    import jax
+
+    s = _STATE.get("settings") or Settings()
+    alive = [i for i in range(s.num_processes) if i not in missing]
+    return bool(alive) and jax.process_index() == alive[0]
+
+
 def to_global(x, sharding):
     """``x`` (host data, the same on every process) as a global array of ``sharding``; unchanged
     when the sharding is addressable from this process alone."""
@@ -208,6 +244,15 @@ def to_global(x, sharding):
         return x
     a = np.asarray(x)
     return jax.make_array_from_callback(a.shape, sharding, lambda idx: a[idx])
+
+
+def replicate(tree, mesh):
+    """Every leaf of ``tree`` (host data, the same on every process) as a global array replicated
+    over ``mesh``; unchanged on a single process."""
+    import jax
+
+    repl = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return jax.tree_util.tree_map(lambda a: to_global(a, repl), tree)
 
 
 def to_host(x) -> np.ndarray:

@@ -1,12 +1,14 @@
 """``covg train`` and ``covg export`` subcommands (wired into ``covg_jax.cli`` by ``register``).
 
-    covg train CONFIG [--out DIR] [--resume] [--no-progress]
+    covg train CONFIG [--out DIR] [--resume] [--no-progress] [--stop-after N]
+               [--coordinator HOST:PORT --num-processes N --process-id I]   (docs/scaling.md)
     covg export CHECKPOINT --out BUNDLE [--dtype float64|float32] [--no-function]
 
 CONFIG is a training YAML (``configs/train_*.yaml``: ``base``, ``overrides``, ``train``).
 CHECKPOINT is a training output folder (its newest good checkpoint of the last stage is used).
 Exit status: 0 on success, 2 on a config or checkpoint error (the message names the field or the
-checkpoint and what is wrong with it).
+checkpoint and what is wrong with it), 3 when a process of a multi-process run is lost (one line
+naming it; ``covg_jax.cli.main``).
 """
 
 from __future__ import annotations
@@ -23,20 +25,30 @@ def _peak_rss_mib() -> float:
 
 
 def _cmd_train(args) -> int:
+    from covg_jax import distributed as dist
     from covg_jax.learn.checkpoint import CheckpointError
     from covg_jax.config import ConfigError
 
     try:
+        if args.stop_after is not None and args.stop_after < 1:
+            raise ConfigError("--stop-after", args.stop_after, "must be >= 1")
+        dist.join(args)  # before anything touches the XLA backend (module-level constants do, on import)
         from covg_jax.learn import train
 
         cfg, tc, raw = train.load_train_config(args.config)
         out = args.out or f"out/train_{__import__('pathlib').Path(args.config).stem}"
         t0 = time.perf_counter()
-        summary = train.train(cfg, tc, out, resume=args.resume, raw=raw, progress=not args.no_progress)
+        summary = train.train(cfg, tc, out, resume=args.resume, raw=raw, progress=not args.no_progress,
+                              stop_after=args.stop_after, checkpoint_at_stop=True)
     except (ConfigError, CheckpointError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     summary.pop("params", None)
+    if not dist.is_writer():
+        import jax
+
+        print(f"process {jax.process_index()}: done (process 0 writes {out})")
+        return 0
     summary["wall_s"] = time.perf_counter() - t0
     summary["peak_rss_mib"] = _peak_rss_mib()
     print(json.dumps(summary, indent=2, default=float))
@@ -69,6 +81,11 @@ def register(subparsers) -> None:
     t.add_argument("--out", default=None, help="output folder (default out/train_<config name>)")
     t.add_argument("--resume", action="store_true", help="continue from the newest good checkpoint in --out")
     t.add_argument("--no-progress", action="store_true", help="no progress bars")
+    t.add_argument("--stop-after", type=int, default=None, metavar="N",
+                   help="stop after N updates in this call, the last one checkpointed (a time box; --resume continues)")
+    from covg_jax import distributed as dist
+
+    dist.add_arguments(t)
     t.set_defaults(func=_cmd_train)
 
     e = subparsers.add_parser("export", help="write a deployable bundle from a training output folder (docs/export.md)")

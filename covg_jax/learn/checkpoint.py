@@ -2,6 +2,7 @@
 
     ckpt = Checkpointer(directory, keep=3)
     ckpt.save(step, state)                       # any pytree of arrays (params, optimizer state, PRNG key, ...)
+                                                 # (across processes: called by every process, written once)
     step, state = ckpt.restore_latest(template)  # newest *good* checkpoint, shapes/dtypes of ``template``
 
 Layout: ``directory/<step>/`` is one orbax checkpoint with two items,
@@ -72,18 +73,25 @@ def _ocp():
 class Checkpointer:
     """Save / restore training states under ``directory`` (see the module docstring)."""
 
-    def __init__(self, directory: str | Path, keep: int = 3):
+    def __init__(self, directory: str | Path, keep: int = 3, solo: bool = False):
         if keep < 1:
             raise ValueError(f"keep: must be >= 1 (got {keep!r})")
         self.directory = Path(directory).absolute()
         self.keep = int(keep)
+        self.solo = bool(solo)
         self._mgr = None
 
-    # orbax manager, created lazily (it creates the directory)
+    # orbax manager, created lazily (it creates the directory). Across processes every process
+    # calls save (orbax syncs them and the primary, process 0, writes once); ``solo``: this process
+    # alone, with no barrier (a survivor saving after the others stopped).
     def _manager(self):
         if self._mgr is None:
             ocp = _ocp()
-            opts = ocp.CheckpointManagerOptions(max_to_keep=self.keep, create=True, enable_async_checkpointing=False)
+            mp = {}
+            if self.solo:
+                me = jax.process_index()
+                mp = {"multiprocessing_options": ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})}
+            opts = ocp.CheckpointManagerOptions(max_to_keep=self.keep, create=True, enable_async_checkpointing=False, **mp)
             self._mgr = ocp.CheckpointManager(self.directory, item_names=("state", "meta"), options=opts)
         return self._mgr
 

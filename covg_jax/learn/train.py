@@ -55,6 +55,7 @@ import optax
 from flax import struct
 from jax import Array
 
+from covg_jax import distributed as dist
 from covg_jax.control import adp, controller as ctl
 from covg_jax.sim import episode as sim
 from covg_jax.learn.checkpoint import Checkpointer, CheckpointError
@@ -292,8 +293,11 @@ def _map(f, xs, batch: int):
 
 def initial_slots(cfg: Config, params, scenes: Scene, key: Array) -> Slot:
     """Episode starts of a batch of scenes (t = 0)."""
+    return _initial_slots(cfg, params, scenes, jax.random.split(key, scenes.start_state.shape[0]))
+
+
+def _initial_slots(cfg: Config, params, scenes: Scene, keys: Array) -> Slot:
     dtype = scenes.start_state.dtype
-    keys = jax.random.split(key, scenes.start_state.shape[0])
 
     def one(sc, k):
         obs, proj = sim.sense(cfg, sc, sc.start_state, jnp.zeros((), dtype), k)
@@ -304,35 +308,86 @@ def initial_slots(cfg: Config, params, scenes: Scene, key: Array) -> Slot:
     return jax.vmap(one)(scenes, keys)
 
 
+# --------------------------------------------------------------------------------------------
+# Data parallelism: slots (scenes, windows) split over the devices of every process
+# --------------------------------------------------------------------------------------------
+
+AXIS = "scenes"
+
+
+def _pspec(*names):
+    return jax.sharding.PartitionSpec(*names)
+
+
+def padded(n: int, devices: int) -> int:
+    """``n`` rounded up to a multiple of ``devices`` (each device gets the same number of slots)."""
+    return -(-n // devices) * devices
+
+
+def pad_dead(tree, alive: Array, n: int):
+    """``tree`` padded to ``n`` entries by repeating the last one, and ``alive`` False on the
+    padding: a dead slot is frozen and inactive (no cost, no transition, no gradient)."""
+    m = alive.shape[0]
+    return sim.pad_to(tree, n), jnp.concatenate([alive, jnp.zeros((n - m,), bool)])
+
+
+def over_slots(local, mesh):
+    """``local(replicated, per_slot)`` run on every device of ``mesh`` with its share of the
+    leading axis of ``per_slot`` (``shard_map``; the size must divide by ``mesh.size``); the
+    outputs are split the same way. Reverse-mode derivatives with respect to ``replicated`` are
+    summed over the devices by the transpose of ``shard_map`` (a ``psum`` over the mesh).
+    ``check_vma=False``: the controller's ``lax.cond`` branches mix replicated and per-slot
+    values, which the varying-axes check rejects; the gradients are checked against one device
+    (tests/test_distributed.py)."""
+    return jax.shard_map(local, mesh=mesh, in_specs=(_pspec(), _pspec(AXIS)), out_specs=_pspec(AXIS), check_vma=False)
+
+
+def sharded_map(f, mesh, replicated, per_slot, batch: int):
+    """``f(replicated, one_slot)`` over the slots, split over ``mesh`` (:func:`over_slots`), on
+    each device a ``lax.map`` of ``batch`` slots at a time."""
+    return over_slots(lambda rep, xs: _map(lambda x: f(rep, x), xs, batch), mesh)(replicated, per_slot)
+
+
 @functools.lru_cache(maxsize=8)
-def _collect_fn(cfg: Config, tc: TrainConfig):
+def _collect_fn(cfg: Config, tc: TrainConfig, mesh):
     chunks = tc.collect_steps // tc.collect_stride
 
     def run(params, scenes, key):
-        slots = initial_slots(cfg, params, scenes, key)
-        keys = jax.random.split(jax.random.fold_in(key, 1), scenes.start_state.shape[0])
+        n = scenes.start_state.shape[0]
+        m = padded(n, mesh.size)
+        k_init = jax.random.split(key, n)
+        k_run = jax.random.split(jax.random.fold_in(key, 1), n)
+        (scenes, k_init, k_run), valid = pad_dead((scenes, k_init, k_run), scenes.valid, m)
+        scenes = scenes.replace(valid=valid)
 
-        def per_scene(sk):
+        def per_scene(p, sk):
             slot, k = sk
 
             def chunk(s, kk):
-                s, _ = slot_window(cfg, tc, params, s, kk, tc.collect_stride)
+                s, _ = slot_window(cfg, tc, p, s, kk, tc.collect_stride)
                 return s, s
 
             _, rec = jax.lax.scan(chunk, slot, jax.random.split(k, chunks))
             return rec  # (chunks, ...)
 
-        return _map(per_scene, (slots, keys), cfg.sim.map_batch)
+        def local(p, x):
+            sc, ki, kr = x
+            return _map(lambda sk: per_scene(p, sk), (_initial_slots(cfg, p, sc, ki), kr), cfg.sim.map_batch)
+
+        return over_slots(local, mesh)(params, (scenes, k_init, k_run))
 
     return jax.jit(run)
 
 
 def collect_buffer(cfg: Config, tc: TrainConfig, params, scenes: Scene, key: Array) -> Slot:
     """The start buffer: carries every ``collect_stride`` steps of closed-loop rollouts of ``scenes``
-    (flattened to one leading axis; ``alive`` marks the usable ones)."""
-    rec = _collect_fn(cfg, tc)(params, scenes, key)
-    flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), rec)
-    return flat
+    (flattened to one leading axis; ``alive`` marks the usable ones), host arrays. The scenes are
+    split over the devices of every process; the buffer is gathered to every process."""
+    mesh = sim.scene_mesh()
+    n = scenes.start_state.shape[0]
+    rec = _collect_fn(cfg, tc, mesh)(dist.replicate(params, mesh), dist.replicate(scenes, mesh), dist.replicate(key, mesh))
+    rec = jax.tree_util.tree_map(lambda a: dist.to_host(a)[:n], rec)
+    return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), rec)
 
 
 def sample_slots(buffer: Slot, key: Array, n: int) -> Slot:
@@ -349,9 +404,16 @@ def with_critic(slots: Slot, critic: adp.CriticParams) -> Slot:
     return slots.replace(cstate=slots.cstate.replace(critic=c))
 
 
-def run_windows(cfg: Config, tc: TrainConfig, params, slots: Slot, key: Array, steps: int, batch: int):
-    keys = jax.random.split(key, slots.x.shape[0])
-    return _map(lambda sk: slot_window(cfg, tc, params, sk[0], sk[1], steps), (slots, keys), batch)
+def run_windows(cfg: Config, tc: TrainConfig, params, slots: Slot, key: Array, steps: int, batch: int, mesh=None):
+    """``steps`` closed-loop steps of every slot, the slots split over ``mesh`` (default: every
+    device of every process) and padded with dead slots to a multiple of its size: the outputs
+    have ``padded(n, mesh.size)`` entries, the padding inactive."""
+    mesh = sim.scene_mesh() if mesh is None else mesh
+    n = slots.x.shape[0]
+    keys = jax.random.split(key, n)
+    (slots, keys), alive = pad_dead((slots, keys), slots.alive, padded(n, mesh.size))
+    slots = slots.replace(alive=alive)
+    return sharded_map(lambda p, sk: slot_window(cfg, tc, p, sk[0], sk[1], steps), mesh, params, (slots, keys), batch)
 
 
 def td_loss_masked(critic: adp.CriticParams, target: adp.CriticParams, tr: adp.Transition, mask: Array, gamma: float) -> Array:
@@ -376,8 +438,9 @@ def objective(tc: TrainConfig, outs: StepOut) -> tuple[Array, Array]:
     return jnp.sum(w * terms), terms
 
 
-def window_metrics(tc: TrainConfig, critic, outs: StepOut, gamma: float) -> dict:
-    """Validation figures of a batch of windows (``outs`` stacked (batch, steps))."""
+def window_metrics(tc: TrainConfig, critic, outs: StepOut, gamma: float, windows: int | None = None) -> dict:
+    """Validation figures of a batch of windows (``outs`` stacked (batch, steps)); ``windows``:
+    how many of them are real (the rest are dead padding, :func:`run_windows`)."""
     obj, terms = objective(tc, outs)
     flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), outs)
     td = td_loss_masked(critic, critic, flat.transition, flat.td_valid, gamma)
@@ -386,7 +449,7 @@ def window_metrics(tc: TrainConfig, critic, outs: StepOut, gamma: float) -> dict
     coll = jnp.any(act & (outs.clearance < 0), axis=1)
     return {
         "objective": obj, "td_loss": td,
-        "collision_rate": jnp.mean(coll.astype(obj.dtype)),
+        "collision_rate": jnp.sum(coll.astype(obj.dtype)) / (coll.shape[0] if windows is None else windows),
         "fov_violation_rate": jnp.sum(m * (~outs.all_visible)) / jnp.maximum(jnp.sum(m), 1.0),
         "rms_px": jnp.sum(m * outs.rms_px) / jnp.maximum(jnp.sum(m), 1.0),
         "track": terms[0], "clearance": terms[1], "fov": terms[2], "effort": terms[3],
@@ -501,7 +564,7 @@ def _validate_fn(cfg: Config, tc: TrainConfig):
     def val(params, slots, key):
         slots = with_critic(slots, params.critic)
         _, outs = run_windows(cfg, tc, params, slots, key, tc.val_window, cfg.sim.map_batch)
-        return window_metrics(tc, params.critic, outs, gamma)
+        return window_metrics(tc, params.critic, outs, gamma, windows=slots.x.shape[0])
 
     return jax.jit(val)
 
@@ -685,15 +748,26 @@ def load_run_config(out: str | Path) -> tuple[Config, TrainConfig]:
 
 
 def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, raw: dict | None = None,
-          progress: bool = True, stop_after: int | None = None) -> dict:
+          progress: bool = True, stop_after: int | None = None, checkpoint_at_stop: bool = False) -> dict:
     """Run (or resume) the training stages; returns a summary dict with the final params.
 
     ``stop_after`` (tests, time boxes) stops after that many updates in this call, as an
-    interruption would (the last checkpoint is what a resume continues from)."""
+    interruption would (the last checkpoint is what a resume continues from); with
+    ``checkpoint_at_stop`` the last update is checkpointed first (``covg train --stop-after``).
+
+    Across processes (``covg_jax.distributed`` joined first, docs/scaling.md): every process holds
+    the same replicated learner state and the same start buffers, rolls out its share of each
+    batch of windows (:func:`run_windows`), and the jitted update reduces the gradients over the
+    mesh, so the processes stay in lockstep; process 0 alone writes ``run.json``, the history, the
+    curves and the progress bar, orbax writes each checkpoint once. When a process stops, the
+    lowest surviving one checkpoints the last completed update, then a one-line
+    :class:`distributed.LostProcess` says who stopped and where a resume continues."""
     tc.check()
     if any(tc.stage_dtype(s) == jnp.float64 for s in tc.stages()):
         jax.config.update("jax_enable_x64", True)
     out = Path(out)
+    writer = dist.is_writer()
+    mesh = sim.scene_mesh()
     if resume:
         check_run_config(out, cfg, tc)
         found = [s for s in tc.stages() if Checkpointer(out / s / "ckpt").scan()[0]]
@@ -703,9 +777,10 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
         existing = [s for s in tc.stages() if Checkpointer(out / s / "ckpt").scan()[0]]
         if existing:
             raise CheckpointError(f"{out} already holds checkpoints ({existing}): pass --resume to continue, or choose another --out")
-        save_run_config(out, cfg, tc, raw or {})
+        if writer:
+            save_run_config(out, cfg, tc, raw or {})
     params = ctl.init_params(cfg, jnp.float32)
-    summary: dict = {"stages": {}, "out": str(out)}
+    summary: dict = {"stages": {}, "out": str(out), "processes": jax.process_count(), "devices": mesh.size}
     done_updates = 0
     buffers: dict = {}
     for stage in tc.stages():
@@ -716,11 +791,12 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
         start = 0
         if resume and ck.scan()[0]:
             start, state, _ = ck.restore_latest(state)
-            state = jax.tree_util.tree_map(jnp.asarray, state)
+        state = dist.replicate(jax.tree_util.tree_map(jnp.asarray, state), mesh)
         rows = _load_history(out, stage, start) if start else []
         if start >= n_updates:
-            params = state["params"]
-            _write_curves(out, stage, rows)  # a kill after the last checkpoint may have left the CSV behind
+            params = jax.device_get(state["params"])
+            if writer:
+                _write_curves(out, stage, rows)  # a kill after the last checkpoint may have left the CSV behind
             summary["stages"][stage] = {"updates": start, "resumed_complete": True}
             ck.close()
             continue
@@ -729,62 +805,103 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
             buffers["base"] = cached_buffers(cfg, tc, out)
         train_buf, val_buf = (cast_floats(b, dtype) for b in buffers["base"])
         t_buf = time.perf_counter() - t0
-        val_slots = sample_slots(val_buf, jax.random.PRNGKey(tc.val_seed + 7919), tc.val_batch)
+        val_slots = dist.replicate(sample_slots(val_buf, jax.random.PRNGKey(tc.val_seed + 7919), tc.val_batch), mesh)
+        train_buf = dist.replicate(train_buf, mesh)
         update = (_critic_update_fn if stage == "critic" else _rbf_update_fn)(cfg, tc)
         validate = _validate_fn(cfg, tc)
-        val_key = jax.random.PRNGKey(tc.val_seed + 104729)
+        val_key = dist.replicate(jax.random.PRNGKey(tc.val_seed + 104729), mesh)
         bar = None
-        if progress:
+        if progress and writer:
             from tqdm import tqdm
 
             bar = tqdm(total=n_updates, initial=start, unit="update", desc=f"train {stage}", dynamic_ncols=True)
         t_upd = 0.0
         last_val: dict = {}
-        if start == 0 and n_updates > 0 and (stop_after is None or done_updates < stop_after):  # the starting point of the curves
-            last_val = _host(validate(state["params"], val_slots, val_key))
-            rows.append({"update": 0, **{f"val_{k}": v for k, v in last_val.items()}, "wall_s": time.perf_counter() - t0})
+        saved = start  # the newest checkpointed update of this stage
+
+        def checkpoint(st, solo: bool = False) -> None:
+            # the history first: a run killed after the checkpoint must find that checkpoint's
+            # rows (a resume keeps the rows up to its step and drops later ones)
+            if writer or solo:
+                _save_history(out, stage, rows)
+            c = Checkpointer(out / stage / "ckpt", keep=tc.keep, solo=True) if solo else ck
+            try:
+                c.save(int(st["step"]), st, extra={"stage": stage})
+            finally:
+                if solo:
+                    c.close()
+            if writer or solo:
+                _write_curves(out, stage, rows)
+
         try:
+            if start == 0 and n_updates > 0 and (stop_after is None or done_updates < stop_after):  # the starting point of the curves
+                last_val = _host(validate(state["params"], val_slots, val_key))
+                rows.append({"update": 0, **{f"val_{k}": v for k, v in last_val.items()}, "wall_s": time.perf_counter() - t0})
             for i in range(start, n_updates):
                 if stop_after is not None and done_updates >= stop_after:
                     break
                 tu = time.perf_counter()
-                state, m = update(state, train_buf)
-                m = _host(m)
+                new, m = update(state, train_buf)
+                m = _host(m)  # a collective that failed (a lost process) raises here ...
+                state = jax.block_until_ready(new)  # ... or here: ``state`` stays the last completed update
                 t_upd += time.perf_counter() - tu
                 done_updates += 1
                 row = {"update": i + 1, **m, "wall_s": time.perf_counter() - t0}
+                rows.append(row)
                 if (i + 1) % tc.val_every == 0 or i + 1 == n_updates:
                     last_val = _host(validate(state["params"], val_slots, val_key))
                     row.update({f"val_{k}": v for k, v in last_val.items()})
-                rows.append(row)
                 if (i + 1) % tc.checkpoint_every == 0 or i + 1 == n_updates:
-                    # the history first: a run killed after the checkpoint must find that
-                    # checkpoint's rows (a resume keeps the rows up to its step and drops later ones)
-                    _save_history(out, stage, rows)
-                    ck.save(i + 1, state, extra={"stage": stage})
-                    _write_curves(out, stage, rows)
+                    checkpoint(state)
+                    saved = i + 1
                 if bar is not None:
                     post = {"loss": f"{m['loss']:.3g}"}
                     if last_val:
                         post.update(val_J=f"{last_val['objective']:.3g}", val_td=f"{last_val['td_loss']:.3g}", val_coll=f"{last_val['collision_rate']:.2f}")
                     bar.set_postfix(post)
                     bar.update(1)
+            if checkpoint_at_stop and int(state["step"]) > saved:
+                checkpoint(state)
+                saved = int(state["step"])
+        except Exception as exc:  # noqa: BLE001 - across processes every failure of a collective means a lost peer
+            if not dist.enabled() or isinstance(exc, (ConfigError, CheckpointError)):
+                raise
+            raise _after_loss(exc, stage, int(jax.device_get(state["step"])), saved, checkpoint, state) from None
         finally:
             if bar is not None:
                 bar.close()
             ck.close()
-        params = state["params"]
+        params = jax.device_get(state["params"])
         summary["stages"][stage] = {
-            "updates": int(state["step"]), "buffer_s": t_buf, "update_s": t_upd,
+            "updates": int(jax.device_get(state["step"])), "buffer_s": t_buf, "update_s": t_upd,
             "updates_run": len([r for r in rows if r["update"] > start and "loss" in r]),
             "last": rows[-1] if rows else None,
-            "buffer_entries": int(train_buf.alive.shape[0]), "buffer_alive": int(np.sum(np.asarray(train_buf.alive))),
+            "buffer_entries": int(train_buf.alive.shape[0]), "buffer_alive": int(np.sum(jax.device_get(train_buf.alive))),
         }
-        if int(state["step"]) < n_updates:
+        if int(jax.device_get(state["step"])) < n_updates:
             summary["interrupted"] = True
             break
     summary["params"] = params
     return summary
+
+
+def _after_loss(exc: BaseException, stage: str, step: int, saved: int, checkpoint, state) -> dist.LostProcess:
+    """The error of a training run that lost a process: the lowest survivor first checkpoints the
+    last completed update (``state``, replicated: every survivor holds it whole) when it is newer
+    than the newest checkpoint, so a resume loses no completed update."""
+    err = exc if isinstance(exc, dist.LostProcess) else dist.lost(exc)
+    msg = str(err).replace("; stopping, no outputs written", "; stopping")
+    if step > saved and dist.writer_after_loss(err.missing):
+        try:
+            checkpoint(state, solo=True)
+            msg += f"; checkpointed {stage} update {step}, the last completed one: --resume continues there"
+        except Exception as e2:  # noqa: BLE001 - the checkpoint of update `saved` stays the newest
+            msg += f"; could not checkpoint {stage} update {step} ({type(e2).__name__}: {str(e2)[:120]}): --resume continues from update {saved}"
+    elif step > saved:
+        msg += f"; the lowest surviving process checkpoints {stage} update {step}"
+    else:
+        msg += f"; {stage} update {step} is checkpointed: --resume continues there"
+    return dist.LostProcess(msg, err.missing)
 
 
 def final_params(out: str | Path) -> tuple[Config, TrainConfig, ctl.ControllerParams, dict]:
