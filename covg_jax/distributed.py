@@ -20,6 +20,7 @@ that never joins makes ``initialize`` fail after ``timeout_s``. JAX's own heartb
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import threading
 import time
@@ -140,6 +141,10 @@ def initialize(s: Settings) -> None:
     timer = threading.Timer(s.timeout_s, give_up)
     timer.daemon = True
     timer.start()
+    from jax._src import distributed as jd
+
+    make_service = jd._jax.get_distributed_runtime_service
+    jd._jax.get_distributed_runtime_service = functools.partial(ServiceProcess, timeout_s=s.timeout_s)  # process 0 only
     try:
         jax.distributed.initialize(coordinator_address=s.coordinator, num_processes=s.num_processes, process_id=s.process_id,
                                    initialization_timeout=s.timeout_s + 60, heartbeat_timeout_seconds=s.timeout_s)
@@ -147,6 +152,7 @@ def initialize(s: Settings) -> None:
         first = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
         raise DistributedError(f"{msg}: {first}") from None
     finally:
+        jd._jax.get_distributed_runtime_service = make_service
         timer.cancel()
     _STATE["settings"] = s
     _STATE["client"] = client = _client()
@@ -164,6 +170,62 @@ def initialize(s: Settings) -> None:
             stop.wait(BEAT_S)
 
     threading.Thread(target=beat, name="covg-heartbeat", daemon=True).start()
+
+
+class ServiceProcess:
+    """JAX's coordination service in a process of its own, started by process 0 in place of the
+    in-process one ``jax.distributed.initialize`` would start (same arguments).
+
+    Why: every process's JAX client polls the service and, when it cannot reach it, aborts the
+    process at once (SIGABRT and a stack trace; the callback that would change that cannot be
+    set from Python). Hosted inside process 0, the service dies with it and takes every survivor
+    down before it can say what happened or save anything. Out of process, and ``recoverable``
+    (a stopped process is not broadcast as a fatal error), it outlives process 0: the survivors
+    see the failed collective, name the lost process and save (:func:`lost`). ``shutdown`` (JAX
+    calls it at exit, after the clients' shutdown barrier) stops it; when process 0 dies, the
+    service serves the survivors ``timeout_s`` longer, then stops by itself."""
+
+    def __init__(self, address: str, num_nodes: int, heartbeat_timeout=None, shutdown_timeout=None, recoverable=None,
+                 timeout_s: int = DEFAULT_TIMEOUT_S, **_):
+        import subprocess
+        import sys
+
+        code = "import sys; from covg_jax.distributed import serve; serve(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))"
+        self.proc = subprocess.Popen([sys.executable, "-c", code, address, str(num_nodes), str(int(heartbeat_timeout or timeout_s))],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                                     start_new_session=True)
+        line = self.proc.stdout.readline().strip()
+        if line != "ready":
+            self.proc.kill()
+            raise DistributedError(f"the coordination service at {address} did not start ({line or 'no output'}; is the port in use?)")
+
+    def shutdown(self) -> None:
+        try:
+            self.proc.stdin.write("stop\n")
+            self.proc.stdin.flush()
+            self.proc.wait(timeout=30)
+        except Exception:  # noqa: BLE001 - already gone
+            self.proc.kill()
+
+
+def serve(address: str, num_nodes: int, timeout_s: int) -> None:
+    """The body of :class:`ServiceProcess`: a recoverable coordination service at ``address``;
+    stops on ``stop`` from process 0, or ``timeout_s`` after process 0 is gone (end of input)."""
+    import sys
+
+    from jax._src.lib import _jax
+
+    try:
+        service = _jax.get_distributed_runtime_service(address, num_nodes, heartbeat_timeout=timeout_s, recoverable=True)
+    except Exception as e:  # noqa: BLE001
+        print((str(e).strip().splitlines() or [type(e).__name__])[0][:200], flush=True)
+        return
+    print("ready", flush=True)
+    line = sys.stdin.readline()
+    if line.strip() != "stop":  # process 0 died: the survivors still name the lost process and save
+        time.sleep(timeout_s)
+    service.shutdown()
+    os._exit(0)
 
 
 def _client():
