@@ -64,6 +64,19 @@ def content_hash(names: list[str], arrays: list[np.ndarray]) -> str:
     return h.hexdigest()
 
 
+def _save_from_file(path: str) -> None:
+    """The child of :meth:`Checkpointer.save` with ``solo``: a single-process save of the leaves
+    in the ``.npz`` at ``path``."""
+    with np.load(path) as z:
+        job = json.loads(str(z["_job"]))
+        arrays = [z[f"l{i:05d}"] for i in range(len(job["names"]))]
+    ck = Checkpointer(job["directory"], keep=job["keep"])
+    try:
+        ck.save_arrays(job["step"], job["names"], arrays, job["extra"])
+    finally:
+        ck.close()
+
+
 def _ocp():
     import orbax.checkpoint as ocp
 
@@ -82,16 +95,11 @@ class Checkpointer:
         self._mgr = None
 
     # orbax manager, created lazily (it creates the directory). Across processes every process
-    # calls save (orbax syncs them and the primary, process 0, writes once); ``solo``: this process
-    # alone, with no barrier (a survivor saving after the others stopped).
+    # calls save: orbax syncs them and process 0 writes (see save for ``solo``)
     def _manager(self):
         if self._mgr is None:
             ocp = _ocp()
-            mp = {}
-            if self.solo:
-                me = jax.process_index()
-                mp = {"multiprocessing_options": ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me})}
-            opts = ocp.CheckpointManagerOptions(max_to_keep=self.keep, create=True, enable_async_checkpointing=False, **mp)
+            opts = ocp.CheckpointManagerOptions(max_to_keep=self.keep, create=True, enable_async_checkpointing=False)
             self._mgr = ocp.CheckpointManager(self.directory, item_names=("state", "meta"), options=opts)
         return self._mgr
 
@@ -107,9 +115,19 @@ class Checkpointer:
         self.close()
 
     def save(self, step: int, state, extra: dict | None = None) -> Path:
-        """Write ``state`` as checkpoint ``step`` (blocking, atomic); prune to the last ``keep``."""
-        ocp = _ocp()
+        """Write ``state`` as checkpoint ``step`` (blocking, atomic); prune to the last ``keep``.
+
+        ``solo`` (a survivor of a multi-process run, the others gone): orbax writes host arrays
+        from process 0 only and syncs every process, so the state goes through a file to a
+        single-process child that saves it (:func:`_save_from_file`)."""
         names, arrays = leaves_with_names(state)
+        if self.solo and jax.process_count() > 1:
+            return self._save_in_child(step, names, arrays, extra)
+        return self.save_arrays(step, names, arrays, extra)
+
+    def save_arrays(self, step: int, names: list[str], arrays: list[np.ndarray], extra: dict | None = None) -> Path:
+        """:meth:`save` of leaves already flattened to ``(names, host arrays)``."""
+        ocp = _ocp()
         meta = {
             "format": FORMAT,
             "step": int(step),
@@ -123,6 +141,29 @@ class Checkpointer:
         mgr = self._manager()
         mgr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(items), meta=ocp.args.JsonSave(meta)), force=True)
         mgr.wait_until_finished()
+        return self.directory / str(int(step))
+
+    def _save_in_child(self, step: int, names, arrays, extra) -> Path:
+        import os
+        import subprocess
+        import sys
+        import tempfile
+
+        self.directory.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".solo-save-", suffix=".npz", dir=self.directory.parent)
+        os.close(fd)
+        try:
+            np.savez(tmp, **{f"l{i:05d}": a for i, a in enumerate(arrays)},
+                     _job=np.asarray(json.dumps({"directory": str(self.directory), "keep": self.keep, "step": int(step),
+                                                 "names": names, "extra": extra or {}})))
+            env = dict(os.environ, JAX_PLATFORMS="cpu")  # the parent keeps its accelerator
+            code = "import sys; from covg_jax.learn.checkpoint import _save_from_file; _save_from_file(sys.argv[1])"
+            r = subprocess.run([sys.executable, "-c", code, tmp], env=env, capture_output=True, text=True, timeout=600)
+            if r.returncode != 0:
+                last = (r.stderr.strip().splitlines() or ["no output"])[-1][:200]
+                raise CheckpointError(f"checkpoint step {step} in {self.directory}: the saving child failed ({last})")
+        finally:
+            Path(tmp).unlink(missing_ok=True)
         return self.directory / str(int(step))
 
     # ---------------------------------------------------------------------------------------
