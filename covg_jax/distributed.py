@@ -13,8 +13,11 @@ share of the windows and the gradients are reduced over the mesh inside the jitt
 process that dies makes the next collective fail at once (gloo: connection reset); the survivors
 then name the lost process from the heartbeat counters each process keeps in the coordination
 service's key-value store, print one line and exit with status 3 (:class:`LostProcess`). A process
-that never joins makes ``initialize`` fail after ``timeout_s``. JAX's own heartbeat check
-(``heartbeat_timeout_seconds`` = ``timeout_s``) aborts any process still waiting after that.
+whose counter stands still for ``timeout_s`` (stopped, or hung without dying: no collective
+fails) makes the others stop the same way from their heartbeat thread (:func:`on_lost` lets a
+training run save first). A process that never joins makes ``initialize`` fail after
+``timeout_s``. The coordination service runs in a process of its own
+(:class:`ServiceProcess`), so losing process 0 does not abort the others.
 """
 
 from __future__ import annotations
@@ -160,12 +163,26 @@ def initialize(s: Settings) -> None:
     _STATE["stop"] = stop
 
     def beat():
+        # advance this process's counter; watch the others': one that stands still for
+        # ``timeout_s`` is a process that hangs (stopped, or wedged without dying), which no
+        # collective reports (the others would wait in it): stop with one line naming it
         k = 0
+        others = [i for i in range(s.num_processes) if i != s.process_id]
+        seen = {i: (None, time.monotonic()) for i in others}
         while not stop.is_set():
             k += 1
             try:
                 client.key_value_set(f"covg/beat/{s.process_id}", str(k), allow_overwrite=True)
+                now = time.monotonic()
+                for i in others:
+                    v = _try_get(client, f"covg/beat/{i}")
+                    if v != seen[i][0]:
+                        seen[i] = (v, now)
             except Exception:  # noqa: BLE001 - the coordinator is gone: the next collective reports it
+                return
+            silent = tuple(i for i in others if now - seen[i][1] > s.timeout_s)
+            if silent:
+                _stop_for_silence(s, silent)
                 return
             stop.wait(BEAT_S)
 
@@ -228,6 +245,37 @@ def serve(address: str, num_nodes: int, timeout_s: int) -> None:
     os._exit(0)
 
 
+def _try_get(client, key: str):
+    try:
+        return client.key_value_try_get(key)
+    except Exception as e:  # noqa: BLE001
+        if "NOT_FOUND" in str(e) or "not found" in str(e).lower():
+            return None
+        raise
+
+
+def on_lost(hook) -> None:
+    """Register ``hook(missing)`` (or ``None`` to clear it): what a process must save when it
+    stops because another one fell silent (called from the heartbeat thread, then exit 3)."""
+    _STATE["on_lost"] = hook
+
+
+def _stop_for_silence(s: Settings, silent: tuple[int, ...]) -> None:
+    import sys
+
+    note = ""
+    hook = _STATE.get("on_lost")
+    if hook is not None:
+        try:
+            note = hook(silent) or ""
+        except Exception as e:  # noqa: BLE001 - the stop must happen anyway
+            note = f"; could not save ({type(e).__name__}: {str(e)[:120]})"
+    who = ", ".join(map(str, silent))
+    print(f"\nerror: process {s.process_id} of {s.num_processes}: lost process {who} (silent for {s.timeout_s} s: "
+          f"stopped or hung){note}", file=sys.stderr, flush=True)
+    os._exit(3)
+
+
 def _client():
     from jax._src import distributed as jd
 
@@ -257,16 +305,7 @@ def missing_processes(wait_s: float = 3 * BEAT_S + 1.0) -> tuple[int, ...]:
     others = [i for i in range(s.num_processes) if i != s.process_id]
 
     def read():
-        out = {}
-        for i in others:
-            try:
-                out[i] = client.key_value_try_get(f"covg/beat/{i}")
-            except Exception as e:  # noqa: BLE001
-                if "NOT_FOUND" in str(e) or "not found" in str(e).lower():
-                    out[i] = None
-                else:
-                    raise
-        return out
+        return {i: _try_get(client, f"covg/beat/{i}") for i in others}
 
     try:
         a = read()

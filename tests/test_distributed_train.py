@@ -143,10 +143,11 @@ def test_two_process_training_update_equals_one_process_and_resumes_in_one(tmp_p
 
 # slow (~3 min: two killed runs and their resumes); the 2-process update above runs in the default suite
 @pytest.mark.slow
-@pytest.mark.parametrize("victim", [0, 1])
-def test_a_lost_process_stops_training_and_the_resume_loses_no_completed_update(tmp_path, victim):
+@pytest.mark.parametrize("victim, sig", [(0, signal.SIGKILL), (1, signal.SIGKILL), (1, signal.SIGSTOP)])
+def test_a_lost_process_stops_training_and_the_resume_loses_no_completed_update(tmp_path, victim, sig):
     """Kill one of 2 training processes mid-stage (process 0 also starts the run's coordination
-    service): the survivor exits 3 within the timeout with one line naming the lost process,
+    service), or stop it (SIGSTOP: a hang, which no collective reports; the heartbeat watch does
+    after the timeout): the survivor exits 3 in bounded time with one line naming the lost process,
     having checkpointed the last completed update (the periodic checkpoint would be none: every
     1000 updates): at least every update process 0's bar showed before the kill, its history
     rows complete; the resume in 1 process runs exactly the remaining updates.
@@ -173,16 +174,20 @@ def test_a_lost_process_stops_training_and_the_resume_loses_no_completed_update(
         assert p0.poll() is None and p1.poll() is None, (tmp_path / "p0.err").read_text()[-1500:]
         time.sleep(0.2)
     killed, survivor = (p0, p1) if victim == 0 else (p1, p0)
-    killed.send_signal(signal.SIGKILL)
+    killed.send_signal(sig)
     t_kill = time.time()
-    rc = survivor.wait(timeout=timeout + 60)
+    try:
+        rc = survivor.wait(timeout=timeout + 60)
+    finally:
+        killed.kill()
     took = time.time() - t_kill
     for fh in errs:
         fh.close()
     text = (tmp_path / f"p{1 - victim}.err").read_text().replace("\r", "\n")
     err = [x for x in text.splitlines() if x.startswith("error:")]
-    assert rc == 3 and took < timeout, (rc, took, err)
+    assert rc == 3 and took < (timeout if sig == signal.SIGKILL else timeout + 15), (rc, took, err)
     assert len(err) == 1 and f"lost process {victim}" in err[0] and "checkpointed critic update" in err[0], err
+    assert sig == signal.SIGKILL or "silent for 30 s" in err[0]
     assert "Check failure" not in text and "Terminating process" not in text  # not JAX's abort
     step = int(err[0].split("checkpointed critic update ")[1].split(",")[0])
     assert Checkpointer(out / "critic" / "ckpt").scan()[0] == [step] and seen <= step < n

@@ -43,6 +43,7 @@ import dataclasses
 import functools
 import json
 import math
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -833,6 +834,8 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
             if writer or solo:
                 _write_curves(out, stage, rows)
 
+        live = {"state": state, "saved": saved}  # the last completed update, for a stop from the heartbeat thread
+        dist.on_lost(lambda missing: _save_after_loss(missing, stage, live["state"], live["saved"], checkpoint))
         try:
             if start == 0 and n_updates > 0 and (stop_after is None or done_updates < stop_after):  # the starting point of the curves
                 last_val = _host(validate(state["params"], val_slots, val_key))
@@ -844,6 +847,7 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
                 new, m = update(state, train_buf)
                 m = _host(m)  # a collective that failed (a lost process) raises here ...
                 state = jax.block_until_ready(new)  # ... or here: ``state`` stays the last completed update
+                live["state"] = state
                 t_upd += time.perf_counter() - tu
                 done_updates += 1
                 row = {"update": i + 1, **m, "wall_s": time.perf_counter() - t0}
@@ -853,7 +857,7 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
                     row.update({f"val_{k}": v for k, v in last_val.items()})
                 if (i + 1) % tc.checkpoint_every == 0 or i + 1 == n_updates:
                     checkpoint(state)
-                    saved = i + 1
+                    saved = live["saved"] = i + 1
                 if bar is not None:
                     post = {"loss": f"{m['loss']:.3g}"}
                     if last_val:
@@ -862,12 +866,15 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
                     bar.update(1)
             if checkpoint_at_stop and int(state["step"]) > saved:
                 checkpoint(state)
-                saved = int(state["step"])
+                saved = live["saved"] = int(state["step"])
         except Exception as exc:  # noqa: BLE001 - across processes every failure of a collective means a lost peer
             if not dist.enabled() or isinstance(exc, (ConfigError, CheckpointError)):
                 raise
-            raise _after_loss(exc, stage, int(jax.device_get(state["step"])), saved, checkpoint, state) from None
+            err = exc if isinstance(exc, dist.LostProcess) else dist.lost(exc)
+            note = _save_after_loss(err.missing, stage, state, saved, checkpoint)
+            raise dist.LostProcess(str(err).replace("; stopping, no outputs written", "; stopping") + note, err.missing) from None
         finally:
+            dist.on_lost(None)
             if bar is not None:
                 bar.close()
             ck.close()
@@ -885,23 +892,26 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
     return summary
 
 
-def _after_loss(exc: BaseException, stage: str, step: int, saved: int, checkpoint, state) -> dist.LostProcess:
-    """The error of a training run that lost a process: the lowest survivor first checkpoints the
-    last completed update (``state``, replicated: every survivor holds it whole) when it is newer
-    than the newest checkpoint, so a resume loses no completed update."""
-    err = exc if isinstance(exc, dist.LostProcess) else dist.lost(exc)
-    msg = str(err).replace("; stopping, no outputs written", "; stopping")
-    if step > saved and dist.writer_after_loss(err.missing):
+def _save_after_loss(missing: tuple[int, ...], stage: str, state, saved: int, checkpoint) -> str:
+    """After losing ``missing``, the lowest survivor checkpoints the last completed update
+    (``state``, replicated: every survivor holds it whole) when it is newer than the newest
+    checkpoint ``saved``, so a resume loses no completed update; returns what to add to the error."""
+    step = int(jax.device_get(state["step"]))
+    with _LOSS_SAVE:  # the main thread (a failed collective) and the heartbeat thread (silence) may both get here
+        if step <= saved or (stage, step) in _LOSS_SAVED:
+            return f"; {stage} update {step} is checkpointed: --resume continues there"
+        if not dist.writer_after_loss(missing):
+            return f"; the lowest surviving process checkpoints {stage} update {step}"
         try:
             checkpoint(state, solo=True)
-            msg += f"; checkpointed {stage} update {step}, the last completed one: --resume continues there"
-        except Exception as e2:  # noqa: BLE001 - the checkpoint of update `saved` stays the newest
-            msg += f"; could not checkpoint {stage} update {step} ({type(e2).__name__}: {str(e2)[:120]}): --resume continues from update {saved}"
-    elif step > saved:
-        msg += f"; the lowest surviving process checkpoints {stage} update {step}"
-    else:
-        msg += f"; {stage} update {step} is checkpointed: --resume continues there"
-    return dist.LostProcess(msg, err.missing)
+        except Exception as e:  # noqa: BLE001 - the checkpoint of update `saved` stays the newest
+            return f"; could not checkpoint {stage} update {step} ({type(e).__name__}: {str(e)[:120]}): --resume continues from update {saved}"
+        _LOSS_SAVED.add((stage, step))
+    return f"; checkpointed {stage} update {step}, the last completed one: --resume continues there"
+
+
+_LOSS_SAVE = threading.Lock()
+_LOSS_SAVED: set = set()
 
 
 def final_params(out: str | Path) -> tuple[Config, TrainConfig, ctl.ControllerParams, dict]:
