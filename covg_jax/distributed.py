@@ -348,11 +348,15 @@ def to_global(x, sharding):
 
 
 def replicate(tree, mesh):
-    """Every leaf of ``tree`` (host data, the same on every process) as a global array replicated
-    over ``mesh``; unchanged on a single process."""
+    """Every leaf of ``tree`` (host data, the same on every process) as an array replicated over
+    ``mesh`` (a global array across processes). Also on one process: a jitted function whose
+    outputs come back with this sharding is then called with the same input shardings each time
+    (another sharding would compile it again)."""
     import jax
 
     repl = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    if repl.is_fully_addressable:
+        return jax.device_put(tree, repl)
     return jax.tree_util.tree_map(lambda a: to_global(a, repl), tree)
 
 
