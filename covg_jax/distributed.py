@@ -174,8 +174,9 @@ def initialize(s: Settings) -> None:
             try:
                 client.key_value_set(f"covg/beat/{s.process_id}", str(k), allow_overwrite=True)
                 now = time.monotonic()
+                beats = dict(client.key_value_dir_get("covg/beat/"))  # one request for every process's counter
                 for i in others:
-                    v = _try_get(client, f"covg/beat/{i}")
+                    v = beats.get(f"covg/beat/{i}")
                     if v != seen[i][0]:
                         seen[i] = (v, now)
             except Exception:  # noqa: BLE001 - the coordinator is gone: the next collective reports it
