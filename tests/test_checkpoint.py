@@ -100,3 +100,16 @@ def test_template_mismatch_is_refused(three):
     with pytest.warns(CheckpointWarning):
         with pytest.raises(CheckpointError, match=r"params'\]\['w'\] has shape"):
             three.restore_latest(other)
+
+
+def test_the_survivors_save_through_a_single_process_child_reads_back_as_any_other(three):
+    """``solo`` saves (a survivor of a multi-process run) go through a child process and a
+    temporary file; the checkpoint is the same format: verified, pruned, restored whole."""
+    from covg_jax.learn.checkpoint import leaves_with_names
+
+    names, arrays = leaves_with_names(_state(5.0))
+    three._save_in_child(5, names, arrays, {"stage": "critic"})
+    assert three.scan() == ([5, 4, 3], [])  # keep = 3: step 2 pruned
+    step, st, meta = three.restore_latest(_state(0.0))
+    assert step == 5 and _same(st, _state(5.0)) and meta["extra"] == {"stage": "critic"}
+    assert [p.name for p in three.directory.parent.iterdir() if p.name.startswith(".solo-save-")] == []  # temp file removed

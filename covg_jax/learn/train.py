@@ -339,7 +339,7 @@ def over_slots(local, mesh):
     summed over the devices by the transpose of ``shard_map`` (a ``psum`` over the mesh).
     ``check_vma=False``: the controller's ``lax.cond`` branches mix replicated and per-slot
     values, which the varying-axes check rejects; the gradients are checked against one device
-    (tests/test_distributed.py)."""
+    (tests/test_distributed_train.py)."""
     return jax.shard_map(local, mesh=mesh, in_specs=(_pspec(), _pspec(AXIS)), out_specs=_pspec(AXIS), check_vma=False)
 
 
