@@ -52,6 +52,10 @@ def _cmd_train(args) -> int:
     summary["wall_s"] = time.perf_counter() - t0
     summary["peak_rss_mib"] = _peak_rss_mib()
     print(json.dumps(summary, indent=2, default=float))
+    if summary.get("interrupted"):
+        print(f"stopped after {args.stop_after} update(s) (--stop-after), the last one checkpointed in {out}/; "
+              f"continue with: covg train {args.config} --out {out} --resume")
+        return 0
     print(f"wrote {out}/ (checkpoints per stage, curves_*.csv / .png); export with: covg export {out} --out BUNDLE")
     return 0
 
