@@ -146,8 +146,10 @@ def initialize(s: Settings) -> None:
     timer.start()
     from jax._src import distributed as jd
 
-    make_service = jd._jax.get_distributed_runtime_service
-    jd._jax.get_distributed_runtime_service = functools.partial(ServiceProcess, timeout_s=s.timeout_s)  # process 0 only
+    lib = getattr(jd, "_jax", None)  # private: a JAX release without it keeps its in-process service
+    make_service = getattr(lib, "get_distributed_runtime_service", None)
+    if make_service is not None:
+        lib.get_distributed_runtime_service = functools.partial(ServiceProcess, timeout_s=s.timeout_s)  # process 0 only
     try:
         jax.distributed.initialize(coordinator_address=s.coordinator, num_processes=s.num_processes, process_id=s.process_id,
                                    initialization_timeout=s.timeout_s + 60, heartbeat_timeout_seconds=s.timeout_s)
@@ -155,7 +157,8 @@ def initialize(s: Settings) -> None:
         first = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
         raise DistributedError(f"{msg}: {first}") from None
     finally:
-        jd._jax.get_distributed_runtime_service = make_service
+        if make_service is not None:
+            lib.get_distributed_runtime_service = make_service
         timer.cancel()
     _STATE["settings"] = s
     _STATE["client"] = client = _client()
