@@ -101,32 +101,26 @@ def _dd_log(w):
     return 2.0 / s * atanhc
 
 
-@jax.custom_jvp
-def _expm_core(A):
-    w, V = jnp.linalg.eigh(A)
-    return _reconstruct(V, jnp.exp(w))
+def _spectral(f, divided_difference):
+    """``A -> V f(w) V^T`` for symmetric ``A = V w V^T``, with the Daleckii-Krein derivative
+    (the divided differences of ``f`` on the eigenvalues) as its JVP."""
+
+    @jax.custom_jvp
+    def core(A):
+        w, V = jnp.linalg.eigh(A)
+        return _reconstruct(V, f(w))
+
+    @core.defjvp
+    def core_jvp(primals, tangents):
+        (A,), (dA,) = primals, tangents
+        w, V = jnp.linalg.eigh(A)
+        return _reconstruct(V, f(w)), _dk_apply(V, divided_difference(w), dA)
+
+    return core
 
 
-@_expm_core.defjvp
-def _expm_core_jvp(primals, tangents):
-    (A,), (dA,) = primals, tangents
-    w, V = jnp.linalg.eigh(A)
-    out = _reconstruct(V, jnp.exp(w))
-    return out, _dk_apply(V, _dd_exp(w), dA)
-
-
-@jax.custom_jvp
-def _logm_core(A):
-    w, V = jnp.linalg.eigh(A)
-    return _reconstruct(V, jnp.log(w))
-
-
-@_logm_core.defjvp
-def _logm_core_jvp(primals, tangents):
-    (A,), (dA,) = primals, tangents
-    w, V = jnp.linalg.eigh(A)
-    out = _reconstruct(V, jnp.log(w))
-    return out, _dk_apply(V, _dd_log(w), dA)
+_expm_core = _spectral(jnp.exp, _dd_exp)
+_logm_core = _spectral(jnp.log, _dd_log)
 
 
 def expm_sym(L: jax.Array) -> jax.Array:
