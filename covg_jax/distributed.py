@@ -177,9 +177,9 @@ def initialize(s: Settings) -> None:
             try:
                 client.key_value_set(f"covg/beat/{s.process_id}", str(k), allow_overwrite=True)
                 now = time.monotonic()
-                beats = dict(client.key_value_dir_get("covg/beat/"))  # one request for every process's counter
+                beats = _beats(client)
                 for i in others:
-                    v = beats.get(f"covg/beat/{i}")
+                    v = beats.get(i)
                     if v != seen[i][0]:
                         seen[i] = (v, now)
             except Exception:  # noqa: BLE001 - the coordinator is gone: the next collective reports it
@@ -249,13 +249,19 @@ def serve(address: str, num_nodes: int, timeout_s: int) -> None:
     os._exit(0)
 
 
-def _try_get(client, key: str):
-    try:
-        return client.key_value_try_get(key)
-    except Exception as e:  # noqa: BLE001
-        if "NOT_FOUND" in str(e) or "not found" in str(e).lower():
-            return None
-        raise
+def _beats(client) -> dict[int, str]:
+    """Every process's liveness counter, by process id (one key-value request)."""
+    return {int(k.rsplit("/", 1)[1]): v for k, v in client.key_value_dir_get("covg/beat/")}
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free on ``host`` now: the coordinator address of processes on one machine
+    (tests, benchmarks, a workstation)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind((host, 0))
+        return sock.getsockname()[1]
 
 
 def on_lost(hook) -> None:
@@ -309,7 +315,8 @@ def missing_processes(wait_s: float = 3 * BEAT_S + 1.0) -> tuple[int, ...]:
     others = [i for i in range(s.num_processes) if i != s.process_id]
 
     def read():
-        return {i: _try_get(client, f"covg/beat/{i}") for i in others}
+        beats = _beats(client)
+        return {i: beats.get(i) for i in others}
 
     try:
         a = read()
@@ -320,24 +327,22 @@ def missing_processes(wait_s: float = 3 * BEAT_S + 1.0) -> tuple[int, ...]:
     return tuple(i for i in others if a[i] == b[i])
 
 
-def lost(exc: BaseException) -> LostProcess:
-    """The one-line error for a failed collective: which process stopped, and the cause."""
+def lost(exc: BaseException, outcome: str = "stopping, no outputs written") -> LostProcess:
+    """The one-line error for a failed collective: which process stopped, the cause, and what this
+    process does about it (``outcome``)."""
     s = _STATE.get("settings") or Settings()
     gone = missing_processes()
     first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
     who = ", ".join(str(i) for i in gone) if gone else "unknown"
-    return LostProcess(f"process {s.process_id} of {s.num_processes}: lost process {who} ({first}); stopping, no outputs written",
-                       gone)
+    return LostProcess(f"process {s.process_id} of {s.num_processes}: lost process {who} ({first}); {outcome}", gone)
 
 
 def writer_after_loss(missing: tuple[int, ...]) -> bool:
     """Whether this process writes what must be saved after losing ``missing``: the lowest
     surviving id (process 0 while the survivors cannot tell who stopped)."""
-    import jax
-
     s = _STATE.get("settings") or Settings()
     alive = [i for i in range(s.num_processes) if i not in missing]
-    return bool(alive) and jax.process_index() == alive[0]
+    return bool(alive) and s.process_id == alive[0]
 
 
 def to_global(x, sharding):

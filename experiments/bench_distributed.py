@@ -14,11 +14,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from covg_jax import distributed as dist
 
 CONFIG = """\
 base: paper_sim
@@ -38,14 +39,6 @@ train:
 """
 
 
-def _port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
-
-
 def _run(cfg: Path, out: Path, processes: int) -> float:
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env.pop("XLA_FLAGS", None)
@@ -54,7 +47,7 @@ def _run(cfg: Path, out: Path, processes: int) -> float:
     if processes == 1:
         procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)]
     else:
-        port = _port()
+        port = dist.free_port()
         procs = [subprocess.Popen(cmd + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(processes), "--process-id", str(i)],
                                   env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for i in range(processes)]
     for p in procs:

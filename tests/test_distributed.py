@@ -4,7 +4,6 @@ processes on the loopback address with the gloo CPU collectives form a 2-process
 import csv
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,14 +15,6 @@ import pytest
 from covg_jax import distributed as dist
 
 SWEEP = ["sweep", "paper_sim", "--controller", "ibvs", "--plot-episodes", "0"]
-
-
-def _port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 def _covg(args, **kw):
@@ -62,7 +53,7 @@ def test_two_process_sweep_equals_the_one_process_sweep(tmp_path):
     one = _covg(common + ["--out", str(tmp_path / "one")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, err = one.communicate(timeout=600)
     assert one.returncode == 0, err[-2000:]
-    port = _port()
+    port = dist.free_port()
     multi = common + ["--out", str(tmp_path / "two"), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
                       "--distributed-timeout", "120"]
     procs = [_covg(multi + ["--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path) for i in (1, 0)]
@@ -84,7 +75,7 @@ def test_two_process_sweep_equals_the_one_process_sweep(tmp_path):
 
 
 def test_a_process_that_never_joins_is_a_one_line_error(tmp_path):
-    p = _covg(SWEEP + ["--scenes", "2", "--steps", "5", "--out", str(tmp_path / "o"), "--coordinator", f"127.0.0.1:{_port()}",
+    p = _covg(SWEEP + ["--scenes", "2", "--steps", "5", "--out", str(tmp_path / "o"), "--coordinator", f"127.0.0.1:{dist.free_port()}",
                        "--num-processes", "2", "--process-id", "0", "--distributed-timeout", "3"],
               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.time()
@@ -103,7 +94,7 @@ def test_killing_one_process_stops_the_other_and_keeps_the_previous_outputs(tmp_
                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     assert first.wait(timeout=600) == 0
     before = (out / "per_scene.csv").read_text()
-    port, timeout = _port(), 30
+    port, timeout = dist.free_port(), 30
     base = SWEEP + ["--scenes", "16", "--steps", "600", "--out", str(out), "--coordinator", f"127.0.0.1:{port}",
                     "--num-processes", "2", "--distributed-timeout", str(timeout)]
     errf = open(tmp_path / "p0.err", "w")

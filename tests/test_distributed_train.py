@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from covg_jax import distributed as dist
 from covg_jax.learn.checkpoint import Checkpointer
 
 REPO = Path(__file__).resolve().parent.parent
@@ -47,17 +48,7 @@ train:
 """
 
 
-def _port() -> int:
-    import socket
-
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
-
-
-def _env(tmp_path, **extra):
+def _env(**extra):
     env = dict(os.environ, JAX_PLATFORMS="cpu", **extra)
     env.pop("XLA_FLAGS", None)  # one CPU device per process
     return env
@@ -122,11 +113,11 @@ def test_two_process_training_update_equals_one_process_and_resumes_in_one(tmp_p
     2-process checkpoint resumes in 1 process and gives the uninterrupted run's second update."""
     cfg = tmp_path / "t.yaml"
     cfg.write_text(CONFIG.format(updates=2, every=1, val_every=1))
-    env = _env(tmp_path, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla_cache"))
+    env = _env(JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla_cache"))
     one = tmp_path / "one"
     _ok(_covg(["train", str(cfg), "--out", str(one), "--no-progress"], env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
     two = tmp_path / "two"
-    procs = _two(["train", str(cfg), "--out", str(two), "--no-progress", "--stop-after", "1"], env, _port(),
+    procs = _two(["train", str(cfg), "--out", str(two), "--no-progress", "--stop-after", "1"], env, dist.free_port(),
                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
     outs = [_ok(p) for p in procs]
     assert "process 1: done" in outs[0] and '"processes": 2' in outs[1]
@@ -158,10 +149,10 @@ def test_a_lost_process_stops_training_and_the_resume_loses_no_completed_update(
     cfg = tmp_path / "t.yaml"
     n = 150
     cfg.write_text(CONFIG.format(updates=n, every=1000, val_every=1000))
-    env = _env(tmp_path, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla_cache"))
+    env = _env(JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla_cache"))
     out, timeout = tmp_path / "run", 30
     errs = [open(tmp_path / f"p{i}.err", "w") for i in (1, 0)]
-    base = ["train", str(cfg), "--out", str(out), "--coordinator", f"127.0.0.1:{_port()}", "--num-processes", "2",
+    base = ["train", str(cfg), "--out", str(out), "--coordinator", f"127.0.0.1:{dist.free_port()}", "--num-processes", "2",
             "--distributed-timeout", str(timeout)]
     p1, p0 = (_covg(base + ["--process-id", str(i)], env, stdout=subprocess.DEVNULL, stderr=fh) for i, fh in zip((1, 0), errs))
     t0 = time.time()

@@ -834,8 +834,8 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
             if writer or solo:
                 _write_curves(out, stage, rows)
 
-        live = {"state": state, "saved": saved}  # the last completed update, for a stop from the heartbeat thread
-        dist.on_lost(lambda missing: _save_after_loss(missing, stage, live["state"], live["saved"], checkpoint))
+        # a stop from the heartbeat thread: the closure reads ``state`` and ``saved`` as they are then
+        dist.on_lost(lambda missing: _save_after_loss(missing, stage, state, saved, checkpoint))  # noqa: B023
         try:
             if start == 0 and n_updates > 0 and (stop_after is None or done_updates < stop_after):  # the starting point of the curves
                 last_val = _host(validate(state["params"], val_slots, val_key))
@@ -847,7 +847,6 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
                 new, m = update(state, train_buf)
                 m = _host(m)  # a collective that failed (a lost process) raises here ...
                 state = jax.block_until_ready(new)  # ... or here: ``state`` stays the last completed update
-                live["state"] = state
                 t_upd += time.perf_counter() - tu
                 done_updates += 1
                 row = {"update": i + 1, **m, "wall_s": time.perf_counter() - t0}
@@ -857,7 +856,7 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
                     row.update({f"val_{k}": v for k, v in last_val.items()})
                 if (i + 1) % tc.checkpoint_every == 0 or i + 1 == n_updates:
                     checkpoint(state)
-                    saved = live["saved"] = i + 1
+                    saved = i + 1
                 if bar is not None:
                     post = {"loss": f"{m['loss']:.3g}"}
                     if last_val:
@@ -866,26 +865,27 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
                     bar.update(1)
             if checkpoint_at_stop and int(state["step"]) > saved:
                 checkpoint(state)
-                saved = live["saved"] = int(state["step"])
+                saved = int(state["step"])
         except Exception as exc:  # noqa: BLE001 - across processes every failure of a collective means a lost peer
             if not dist.enabled() or isinstance(exc, (ConfigError, CheckpointError)):
                 raise
-            err = exc if isinstance(exc, dist.LostProcess) else dist.lost(exc)
+            err = exc if isinstance(exc, dist.LostProcess) else dist.lost(exc, outcome="stopping")
             note = _save_after_loss(err.missing, stage, state, saved, checkpoint)
-            raise dist.LostProcess(str(err).replace("; stopping, no outputs written", "; stopping") + note, err.missing) from None
+            raise dist.LostProcess(str(err) + note, err.missing) from None
         finally:
             dist.on_lost(None)
             if bar is not None:
                 bar.close()
             ck.close()
         params = jax.device_get(state["params"])
+        step = int(jax.device_get(state["step"]))
         summary["stages"][stage] = {
-            "updates": int(jax.device_get(state["step"])), "buffer_s": t_buf, "update_s": t_upd,
+            "updates": step, "buffer_s": t_buf, "update_s": t_upd,
             "updates_run": len([r for r in rows if r["update"] > start and "loss" in r]),
             "last": rows[-1] if rows else None,
             "buffer_entries": int(train_buf.alive.shape[0]), "buffer_alive": int(np.sum(jax.device_get(train_buf.alive))),
         }
-        if int(jax.device_get(state["step"])) < n_updates:
+        if step < n_updates:
             summary["interrupted"] = True
             break
     summary["params"] = params
