@@ -22,6 +22,7 @@ training run save first). A process that never joins makes ``initialize`` fail a
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import functools
 import os
@@ -34,6 +35,7 @@ ENV = {"coordinator": "COVG_COORDINATOR", "num_processes": "COVG_NUM_PROCESSES",
        "timeout_s": "COVG_DISTRIBUTED_TIMEOUT"}
 DEFAULT_TIMEOUT_S = 180
 BEAT_S = 0.5  # heartbeat period of the liveness counters
+SHUTDOWN_GRACE_S = 2.0  # the service outlives the shutdown barrier by this long (ServiceProcess)
 
 
 class DistributedError(RuntimeError):
@@ -190,7 +192,23 @@ def initialize(s: Settings) -> None:
                 return
             stop.wait(BEAT_S)
 
-    threading.Thread(target=beat, name="covg-heartbeat", daemon=True).start()
+    thread = threading.Thread(target=beat, name="covg-heartbeat", daemon=True)
+    thread.start()
+    _STATE["heartbeat"] = thread
+    atexit.register(_stop_heartbeat)  # after jax's own exit handler was registered, so it runs first
+
+
+def _stop_heartbeat(wait_s: float = 2 * BEAT_S + 5.0) -> None:
+    """Stop the heartbeat thread and wait for it, at the interpreter's exit: a daemon thread
+    still inside a key-value call when the interpreter finalizes is ended by ``pthread_exit``,
+    whose unwinding through the C++ binding aborts the process (``FATAL: exception not
+    rethrown``, SIGABRT), after a run that had succeeded. Registered after JAX's exit handler
+    (which shuts the client down), it runs before it."""
+    stop, thread = _STATE.get("stop"), _STATE.get("heartbeat")
+    if stop is not None:
+        stop.set()
+    if thread is not None and thread is not threading.current_thread():
+        thread.join(wait_s)
 
 
 class ServiceProcess:
@@ -203,8 +221,9 @@ class ServiceProcess:
     down before it can say what happened or save anything. Out of process, and ``recoverable``
     (a stopped process is not broadcast as a fatal error), it outlives process 0: the survivors
     see the failed collective, name the lost process and save (:func:`lost`). ``shutdown`` (JAX
-    calls it at exit, after the clients' shutdown barrier) stops it; when process 0 dies, the
-    service serves the survivors ``timeout_s`` longer, then stops by itself."""
+    calls it at exit, after the clients' shutdown barrier) stops it ``SHUTDOWN_GRACE_S`` later (the
+    other processes' barrier replies still in flight; stopped under them, those processes abort);
+    when process 0 dies, the service serves the survivors ``timeout_s`` longer, then stops by itself."""
 
     def __init__(self, address: str, num_nodes: int, heartbeat_timeout=None, shutdown_timeout=None, recoverable=None,
                  timeout_s: int = DEFAULT_TIMEOUT_S, **_):
@@ -245,6 +264,8 @@ def serve(address: str, num_nodes: int, timeout_s: int) -> None:
     line = sys.stdin.readline()
     if line.strip() != "stop":  # process 0 died: the survivors still name the lost process and save
         time.sleep(timeout_s)
+    else:  # process 0 passed the shutdown barrier; the others' replies may still be on their way,
+        time.sleep(SHUTDOWN_GRACE_S)  # and a service stopped under them aborts those processes
     service.shutdown()
     os._exit(0)
 

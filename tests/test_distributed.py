@@ -74,6 +74,32 @@ def test_two_process_sweep_equals_the_one_process_sweep(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["one", "two"]  # nothing else written, no partial folder
 
 
+JOIN_AND_EXIT = """
+import sys
+from covg_jax import distributed as dist
+dist.BEAT_S = 0.0  # a heartbeat always inside a key-value call: the widest window for the exit race
+dist.initialize(dist.settings_from(sys.argv[1], 2, int(sys.argv[2]), 60, environ={}))
+import jax
+print(jax.process_count())
+"""
+
+
+def test_two_processes_that_join_and_exit_at_once_both_exit_cleanly():
+    """Exit races (each aborted a finished run with SIGABRT, seen in CI): the heartbeat thread
+    caught in a key-value call while the interpreter finalizes (``FATAL: exception not
+    rethrown``; 10 of 10 such runs before the fix), and the service stopped under the other
+    process's shutdown reply (3 of 12 runs). Four runs with a heartbeat that never rests."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    for _ in range(4):
+        port = dist.free_port()
+        procs = [subprocess.Popen([sys.executable, "-c", JOIN_AND_EXIT, f"127.0.0.1:{port}", str(i)], env=env, text=True,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE) for i in (0, 1)]
+        outs = [p.communicate(timeout=120) for p in procs]
+        assert [p.returncode for p in procs] == [0, 0], [o[1][-1500:] for o in outs]
+        assert [o[0].strip() for o in outs] == ["2", "2"]
+
+
 def test_a_process_that_never_joins_is_a_one_line_error(tmp_path):
     p = _covg(SWEEP + ["--scenes", "2", "--steps", "5", "--out", str(tmp_path / "o"), "--coordinator", f"127.0.0.1:{dist.free_port()}",
                        "--num-processes", "2", "--process-id", "0", "--distributed-timeout", "3"],
