@@ -326,6 +326,62 @@ def is_writer() -> bool:
     return jax.process_index() == 0
 
 
+def check_shared_folder(path, flag: str = "--out") -> None:
+    """Every process sees the same folder at ``path`` (no-op for one process), or every process
+    stops with the same one-line :class:`DistributedError` naming the processes that do not.
+
+    A training run reads and writes its checkpoints through ``--out`` on every process (orbax's
+    multi-process saves; each process's resume decision): on a folder that is not shared (a
+    host-local disk, a relative path from different working directories) the processes would
+    decide differently and wait on each other in the next collective. Process 0 writes a token
+    into ``path``; the others read it; process 0 gathers their answers and says the verdict
+    through the coordination service's key-value store."""
+    import uuid
+    from pathlib import Path
+
+    s, client = _STATE.get("settings"), _STATE.get("client")
+    if s is None or not s.enabled or client is None:
+        return
+    path = Path(path)
+    marker = path / ".covg-shared-folder"
+    n = _STATE["shared_checks"] = _STATE.get("shared_checks", 0) + 1
+    key = f"covg/shared/{n}"
+    wait_ms = int(s.timeout_s * 1000)
+    try:
+        if s.process_id == 0:
+            token = uuid.uuid4().hex
+            path.mkdir(parents=True, exist_ok=True)
+            marker.write_text(token)
+            client.key_value_set(f"{key}/token", token)
+            blind = []
+            for i in range(1, s.num_processes):
+                answer = client.blocking_key_value_get(f"{key}/{i}", wait_ms)
+                if answer != "ok":
+                    blind.append((i, answer))
+            verdict = ""
+            if blind:
+                who = ", ".join(str(i) for i, _ in blind)
+                verdict = (f"{flag} {path}: not the same folder on every process (process{'es' if len(blind) > 1 else ''} "
+                           f"{who} do{'' if len(blind) > 1 else 'es'} not see the token process 0 wrote there, looking in "
+                           f"{blind[0][1]}): a run across hosts needs {flag} on a filesystem every host sees, "
+                           f"as an absolute path")
+            client.key_value_set(f"{key}/verdict", verdict or "ok")
+            marker.unlink(missing_ok=True)
+        else:
+            token = client.blocking_key_value_get(f"{key}/token", wait_ms)
+            try:
+                seen = marker.read_text()
+            except OSError:
+                seen = None
+            client.key_value_set(f"{key}/{s.process_id}", "ok" if seen == token else str(path.resolve()))
+            verdict = client.blocking_key_value_get(f"{key}/verdict", wait_ms)
+            verdict = "" if verdict == "ok" else verdict
+    except Exception as e:  # noqa: BLE001 - a peer stopped while checking
+        raise lost(e) from None
+    if verdict:
+        raise DistributedError(f"process {s.process_id} of {s.num_processes}: {verdict}")
+
+
 def missing_processes(wait_s: float = 3 * BEAT_S + 1.0) -> tuple[int, ...]:
     """Processes whose liveness counter does not advance within ``wait_s`` (all others when the
     coordination service itself is gone: then process 0, which hosts it, is named)."""

@@ -108,6 +108,27 @@ def test_gradients_through_the_slot_split_equal_one_device():
     assert r.returncode == 0 and r.stdout.startswith("ok"), r.stderr[-2000:]
 
 
+def test_an_out_folder_not_shared_by_every_process_is_a_one_line_error(tmp_path):
+    """A relative --out from two working directories (as a host-local disk would be): both
+    processes stop before any work, exit 3, with the same line naming process 1 and its folder."""
+    cfg = tmp_path / "t.yaml"
+    cfg.write_text(CONFIG.format(updates=2, every=1, val_every=1))
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir()
+    port = dist.free_port()
+    procs = [_covg(["train", str(cfg), "--out", "run", "--no-progress", "--coordinator", f"127.0.0.1:{port}",
+                    "--num-processes", "2", "--process-id", str(i), "--distributed-timeout", "60"], _env(),
+                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path / d) for i, d in ((0, "a"), (1, "b"))]
+    errs = [p.communicate(timeout=300)[1] for p in procs]
+    assert [p.returncode for p in procs] == [3, 3], errs
+    for i, err in enumerate(errs):
+        line = err.strip().splitlines()[-1]
+        assert line.startswith(f"error: process {i} of 2: --out run: not the same folder on every process (process 1 does not see"), err
+        assert str(tmp_path / "b" / "run") in line and "a filesystem every host sees" in line
+    assert not (tmp_path / "a" / "run" / "run.json").exists() and not (tmp_path / "a" / "run" / ".covg-shared-folder").exists()
+    assert not (tmp_path / "b" / "run").exists()
+
+
 def test_two_process_training_update_equals_one_process_and_resumes_in_one(tmp_path):
     """One critic update (float64) from 2 processes equals the 1-process update to 1e-6; the
     2-process checkpoint resumes in 1 process and gives the uninterrupted run's second update."""

@@ -767,6 +767,7 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
     if any(tc.stage_dtype(s) == jnp.float64 for s in tc.stages()):
         jax.config.update("jax_enable_x64", True)
     out = Path(out)
+    dist.check_shared_folder(out)  # every process reads and writes the checkpoints through it
     writer = dist.is_writer()
     mesh = sim.scene_mesh()
     if resume:
