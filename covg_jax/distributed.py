@@ -336,7 +336,6 @@ def check_shared_folder(path, flag: str = "--out") -> None:
     decide differently and wait on each other in the next collective. Process 0 writes a token
     into ``path``; the others read it; process 0 gathers their answers and says the verdict
     through the coordination service's key-value store."""
-    import uuid
     from pathlib import Path
 
     s, client = _STATE.get("settings"), _STATE.get("client")
@@ -349,37 +348,48 @@ def check_shared_folder(path, flag: str = "--out") -> None:
     wait_ms = int(s.timeout_s * 1000)
     try:
         if s.process_id == 0:
-            token = uuid.uuid4().hex
-            path.mkdir(parents=True, exist_ok=True)
-            marker.write_text(token)
-            client.key_value_set(f"{key}/token", token)
-            blind = []
-            for i in range(1, s.num_processes):
-                answer = client.blocking_key_value_get(f"{key}/{i}", wait_ms)
-                if answer != "ok":
-                    blind.append((i, answer))
-            verdict = ""
-            if blind:
-                who = ", ".join(str(i) for i, _ in blind)
-                verdict = (f"{flag} {path}: not the same folder on every process (process{'es' if len(blind) > 1 else ''} "
-                           f"{who} do{'' if len(blind) > 1 else 'es'} not see the token process 0 wrote there, looking in "
-                           f"{blind[0][1]}): a run across hosts needs {flag} on a filesystem every host sees, "
-                           f"as an absolute path")
-            client.key_value_set(f"{key}/verdict", verdict or "ok")
-            marker.unlink(missing_ok=True)
+            problem = _write_and_gather(client, key, marker, s.num_processes, wait_ms, flag)
+            if problem:
+                problem = f"{flag} {path}: {problem}"
+            client.key_value_set(f"{key}/verdict", problem or "ok")
         else:
             token = client.blocking_key_value_get(f"{key}/token", wait_ms)
-            try:
-                seen = marker.read_text()
-            except OSError:
-                seen = None
-            client.key_value_set(f"{key}/{s.process_id}", "ok" if seen == token else str(path.resolve()))
-            verdict = client.blocking_key_value_get(f"{key}/verdict", wait_ms)
-            verdict = "" if verdict == "ok" else verdict
+            if token:  # empty: process 0 could not write it, the verdict says why
+                try:
+                    seen = marker.read_text()
+                except OSError:
+                    seen = None
+                client.key_value_set(f"{key}/{s.process_id}", "ok" if seen == token else str(path.resolve()))
+            problem = client.blocking_key_value_get(f"{key}/verdict", wait_ms)
+            problem = "" if problem == "ok" else problem
     except Exception as e:  # noqa: BLE001 - a peer stopped while checking
         raise lost(e) from None
-    if verdict:
-        raise DistributedError(f"process {s.process_id} of {s.num_processes}: {verdict}")
+    if problem:
+        raise DistributedError(f"process {s.process_id} of {s.num_processes}: {problem}")
+
+
+def _write_and_gather(client, key: str, marker, num_processes: int, wait_ms: int, flag: str) -> str:
+    """Process 0's part of :func:`check_shared_folder`: write the token, publish it, gather the
+    others' answers; what is wrong, or ``""``."""
+    import uuid
+
+    token = uuid.uuid4().hex
+    try:
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text(token)
+    except OSError as e:
+        client.key_value_set(f"{key}/token", "")
+        return f"process 0 cannot write there ({type(e).__name__}: {e})"
+    client.key_value_set(f"{key}/token", token)
+    answers = {i: client.blocking_key_value_get(f"{key}/{i}", wait_ms) for i in range(1, num_processes)}
+    marker.unlink(missing_ok=True)
+    blind = [i for i, a in answers.items() if a != "ok"]
+    if not blind:
+        return ""
+    many = len(blind) > 1
+    return (f"not the same folder on every process (process{'es' if many else ''} {', '.join(map(str, blind))} "
+            f"do{'' if many else 'es'} not see the token process 0 wrote there, looking in {answers[blind[0]]}): "
+            f"a run across hosts needs {flag} on a filesystem every host sees, as an absolute path")
 
 
 def missing_processes(wait_s: float = 3 * BEAT_S + 1.0) -> tuple[int, ...]:

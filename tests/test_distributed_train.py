@@ -110,7 +110,8 @@ def test_gradients_through_the_slot_split_equal_one_device():
 
 def test_an_out_folder_not_shared_by_every_process_is_a_one_line_error(tmp_path):
     """A relative --out from two working directories (as a host-local disk would be): both
-    processes stop before any work, exit 3, with the same line naming process 1 and its folder."""
+    processes stop before any work, exit 3, with the same line naming process 1 and its folder;
+    an --out process 0 cannot create stops both at once with that reason."""
     cfg = tmp_path / "t.yaml"
     cfg.write_text(CONFIG.format(updates=2, every=1, val_every=1))
     for d in ("a", "b"):
@@ -127,6 +128,15 @@ def test_an_out_folder_not_shared_by_every_process_is_a_one_line_error(tmp_path)
         assert str(tmp_path / "b" / "run") in line and "a filesystem every host sees" in line
     assert not (tmp_path / "a" / "run" / "run.json").exists() and not (tmp_path / "a" / "run" / ".covg-shared-folder").exists()
     assert not (tmp_path / "b" / "run").exists()
+    (tmp_path / "a" / "file").write_text("")  # an --out process 0 cannot create: every process says so at once
+    port = dist.free_port()
+    procs = [_covg(["train", str(cfg), "--out", str(tmp_path / "a" / "file" / "run"), "--no-progress", "--coordinator",
+                    f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i), "--distributed-timeout", "60"], _env(),
+                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for i in (0, 1)]
+    errs = [p.communicate(timeout=300)[1] for p in procs]
+    assert [p.returncode for p in procs] == [3, 3], errs
+    for i, err in enumerate(errs):
+        assert f"error: process {i} of 2: --out {tmp_path / 'a' / 'file' / 'run'}: process 0 cannot write there (" in err, err
 
 
 def test_two_process_training_update_equals_one_process_and_resumes_in_one(tmp_path):
