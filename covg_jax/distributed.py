@@ -165,7 +165,6 @@ def initialize(s: Settings) -> None:
     _STATE["settings"] = s
     _STATE["client"] = client = _client()
     stop = threading.Event()
-    _STATE["stop"] = stop
 
     def beat():
         # advance this process's counter; watch the others': one that stands still for
@@ -194,21 +193,17 @@ def initialize(s: Settings) -> None:
 
     thread = threading.Thread(target=beat, name="covg-heartbeat", daemon=True)
     thread.start()
-    _STATE["heartbeat"] = thread
-    atexit.register(_stop_heartbeat)  # after jax's own exit handler was registered, so it runs first
+    atexit.register(_stop_heartbeat, stop, thread)  # after jax's own exit handler was registered, so it runs first
 
 
-def _stop_heartbeat(wait_s: float = 2 * BEAT_S + 5.0) -> None:
+def _stop_heartbeat(stop: threading.Event, thread: threading.Thread, wait_s: float = 2 * BEAT_S + 5.0) -> None:
     """Stop the heartbeat thread and wait for it, at the interpreter's exit: a daemon thread
     still inside a key-value call when the interpreter finalizes is ended by ``pthread_exit``,
     whose unwinding through the C++ binding aborts the process (``FATAL: exception not
     rethrown``, SIGABRT), after a run that had succeeded. Registered after JAX's exit handler
     (which shuts the client down), it runs before it."""
-    stop, thread = _STATE.get("stop"), _STATE.get("heartbeat")
-    if stop is not None:
-        stop.set()
-    if thread is not None and thread is not threading.current_thread():
-        thread.join(wait_s)
+    stop.set()
+    thread.join(wait_s)
 
 
 class ServiceProcess:
@@ -338,9 +333,9 @@ def check_shared_folder(path, flag: str = "--out") -> None:
     through the coordination service's key-value store."""
     from pathlib import Path
 
-    s, client = _STATE.get("settings"), _STATE.get("client")
-    if s is None or not s.enabled or client is None:
+    if not enabled():
         return
+    s, client = _STATE["settings"], _STATE["client"]
     path = Path(path)
     marker = path / ".covg-shared-folder"
     n = _STATE["shared_checks"] = _STATE.get("shared_checks", 0) + 1

@@ -17,10 +17,14 @@ from covg_jax import distributed as dist
 SWEEP = ["sweep", "paper_sim", "--controller", "ibvs", "--plot-episodes", "0"]
 
 
-def _covg(args, **kw):
+def _env() -> dict:
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env.pop("XLA_FLAGS", None)  # one CPU device per process
-    return subprocess.Popen([sys.executable, "-m", "covg_jax.cli", *args], env=env, text=True, **kw)
+    return env
+
+
+def _covg(args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "covg_jax.cli", *args], env=_env(), text=True, **kw)
 
 
 def _rows(path: Path) -> list[dict]:
@@ -89,11 +93,9 @@ def test_two_processes_that_join_and_exit_at_once_both_exit_cleanly():
     caught in a key-value call while the interpreter finalizes (``FATAL: exception not
     rethrown``; 10 of 10 such runs before the fix), and the service stopped under the other
     process's shutdown reply (3 of 12 runs). Four runs with a heartbeat that never rests."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    env.pop("XLA_FLAGS", None)
     for _ in range(4):
         port = dist.free_port()
-        procs = [subprocess.Popen([sys.executable, "-c", JOIN_AND_EXIT, f"127.0.0.1:{port}", str(i)], env=env, text=True,
+        procs = [subprocess.Popen([sys.executable, "-c", JOIN_AND_EXIT, f"127.0.0.1:{port}", str(i)], env=_env(), text=True,
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE) for i in (0, 1)]
         outs = [p.communicate(timeout=120) for p in procs]
         assert [p.returncode for p in procs] == [0, 0], [o[1][-1500:] for o in outs]

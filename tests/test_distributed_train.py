@@ -64,9 +64,10 @@ def _ok(p, timeout=900):
     return out
 
 
-def _two(args, env, port, timeout_s=120, **kw):
+def _two(args, env, port, timeout_s=120, cwds=None, **kw):
+    """Processes 1 and 0 of a 2-process run (in that order); ``cwds``: a working directory each."""
     multi = args + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--distributed-timeout", str(timeout_s)]
-    return [_covg(multi + ["--process-id", str(i)], env, **kw) for i in (1, 0)]
+    return [_covg(multi + ["--process-id", str(i)], env, **(dict(kw, cwd=cwds[i]) if cwds else kw)) for i in (1, 0)]
 
 
 def _params(out: Path, step: int) -> dict:
@@ -116,26 +117,22 @@ def test_an_out_folder_not_shared_by_every_process_is_a_one_line_error(tmp_path)
     cfg.write_text(CONFIG.format(updates=2, every=1, val_every=1))
     for d in ("a", "b"):
         (tmp_path / d).mkdir()
-    port = dist.free_port()
-    procs = [_covg(["train", str(cfg), "--out", "run", "--no-progress", "--coordinator", f"127.0.0.1:{port}",
-                    "--num-processes", "2", "--process-id", str(i), "--distributed-timeout", "60"], _env(),
-                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path / d) for i, d in ((0, "a"), (1, "b"))]
+    procs = _two(["train", str(cfg), "--out", "run", "--no-progress"], _env(), dist.free_port(), 60,
+                 cwds=(tmp_path / "a", tmp_path / "b"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     errs = [p.communicate(timeout=300)[1] for p in procs]
     assert [p.returncode for p in procs] == [3, 3], errs
-    for i, err in enumerate(errs):
+    for i, err in zip((1, 0), errs):
         line = err.strip().splitlines()[-1]
         assert line.startswith(f"error: process {i} of 2: --out run: not the same folder on every process (process 1 does not see"), err
         assert str(tmp_path / "b" / "run") in line and "a filesystem every host sees" in line
     assert not (tmp_path / "a" / "run" / "run.json").exists() and not (tmp_path / "a" / "run" / ".covg-shared-folder").exists()
     assert not (tmp_path / "b" / "run").exists()
     (tmp_path / "a" / "file").write_text("")  # an --out process 0 cannot create: every process says so at once
-    port = dist.free_port()
-    procs = [_covg(["train", str(cfg), "--out", str(tmp_path / "a" / "file" / "run"), "--no-progress", "--coordinator",
-                    f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i), "--distributed-timeout", "60"], _env(),
-                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for i in (0, 1)]
+    procs = _two(["train", str(cfg), "--out", str(tmp_path / "a" / "file" / "run"), "--no-progress"], _env(), dist.free_port(), 60,
+                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     errs = [p.communicate(timeout=300)[1] for p in procs]
     assert [p.returncode for p in procs] == [3, 3], errs
-    for i, err in enumerate(errs):
+    for i, err in zip((1, 0), errs):
         assert f"error: process {i} of 2: --out {tmp_path / 'a' / 'file' / 'run'}: process 0 cannot write there (" in err, err
 
 
