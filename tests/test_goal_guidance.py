@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from covg_jax.model import camera, kinematics as kin, lidar
+from covg_jax.model import camera, kinematics as kin, lidar, numerics
 from covg_jax.control import controller as ctl, goal, guidance
 from covg_jax.sim import episode as sim, sweep
 from covg_jax.config import replace, resolve_config
@@ -240,14 +240,38 @@ def test_guidance_gradients_are_finite_beside_and_at_the_goal():
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(0, 10_000), st.floats(-3.0, 3.0))
-def test_solve_spd_matches_linalg_solve(seed, log_cond):
+@given(st.integers(0, 10_000), st.floats(-3.0, 3.0), st.sampled_from([2, 4]), st.sampled_from([0, 1, 8]))
+def test_solve_spd_matches_linalg_solve(seed, log_cond, n, k):
     rng = np.random.default_rng(seed)
-    Q, _ = np.linalg.qr(rng.normal(size=(4, 4)))
-    A = Q @ np.diag(10.0 ** np.linspace(0.0, log_cond, 4)) @ Q.T * 10.0 ** rng.uniform(-3, 3)
-    b = rng.normal(size=4)
-    x = np.asarray(goal.solve_spd(jnp.asarray(A), jnp.asarray(b)))
+    Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    A = Q @ np.diag(10.0 ** np.linspace(0.0, log_cond, n)) @ Q.T * 10.0 ** rng.uniform(-3, 3)
+    b = rng.normal(size=(n, k) if k else n)  # a vector or k right-hand sides
+    x = np.asarray(numerics.solve_spd(jnp.asarray(A), jnp.asarray(b)))
+    assert x.shape == b.shape
     np.testing.assert_allclose(A @ x, b, rtol=1e-10, atol=1e-10 * np.abs(A).max() * np.abs(x).max())
+
+
+def test_goal_residual_jacobian_matches_forward_mode(x64):
+    """The analytic reprojection Jacobian of the goal estimate equals jax.jacfwd of the residual,
+    over random states, goals, pixels and visibility (points behind the camera included)."""
+    cfg = resolve_config("paper_sim")
+    scene = scene_from_config(cfg, jnp.float64)
+    K = camera.Intrinsics.from_config(cfg.camera, jnp.float64)
+    geom = kin.Geometry.from_config(cfg.robot, jnp.float64)
+    cP = goal.target_in_desired_camera(K, scene.s_star, scene.Z_star)
+    rng = np.random.default_rng(3)
+    behind = 0
+    for _ in range(60):
+        x = jnp.asarray(rng.normal(size=5) * [2, 2, 3, 1, 0.3])
+        q = jnp.asarray(rng.normal(size=4) * [3, 3, 3, 0.4])
+        s = jnp.asarray(rng.uniform(0, 600, 8))
+        wv = jnp.repeat(jnp.asarray(rng.uniform(size=4) < 0.8, jnp.float64), 2)
+        res = lambda qq: (goal.predicted_pixels(qq, x, K, geom, cP, cfg.camera.min_depth) - s) * wv  # noqa: E731
+        r, J = goal.residual_and_jacobian(q, x, s, wv, K, geom, cP, cfg.camera.min_depth)
+        np.testing.assert_allclose(np.asarray(r), np.asarray(res(q)), rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(J), np.asarray(jax.jacfwd(res)(q)), rtol=1e-10, atol=1e-9)
+        behind += int(np.any(np.asarray(kin.points_in_camera(x, geom, goal.world_target(q, geom, cP))[2]) <= cfg.camera.min_depth))
+    assert behind > 0  # the clamped-depth branch was exercised
 
 
 def test_gauss_newton_batched_starts_equal_separate_loops(x64):

@@ -13,6 +13,7 @@ from flax import struct
 from jax import Array
 
 from covg_jax.model import camera
+from covg_jax.model.numerics import solve_spd
 
 
 def feature_metric(
@@ -57,7 +58,7 @@ def damped_weighted_pinv(A: Array, w: Array, damping: float) -> Array:
     """(A^T W A + lambda^2 I)^{-1} A^T W for diagonal W = diag(w) (eq. 17, 19)."""
     AtW = A.T * w[None, :]
     G = AtW @ A + (damping**2) * jnp.eye(A.shape[1], dtype=A.dtype)
-    return jnp.linalg.solve(G, AtW)
+    return solve_spd(G, AtW)  # G is SPD (w > 0); a LAPACK LU per horizon step cost more than its arithmetic
 
 
 def gimbal_projector(A_g: Array, w: Array, damping: float = 0.0) -> Array:

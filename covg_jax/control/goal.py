@@ -28,6 +28,7 @@ from flax import struct
 from jax import Array
 
 from covg_jax.model import camera, kinematics as kin
+from covg_jax.model.numerics import solve_spd
 
 
 @struct.dataclass
@@ -104,43 +105,74 @@ def initial_guess(x: Array, s: Array, visible: Array, K: camera.Intrinsics, geom
     return jnp.stack([t[0], t[1], yaw, phi])
 
 
-def solve_spd(A: Array, b: Array) -> Array:
-    """x = A^-1 b for a small SPD A (n x n, n static) by a Cholesky unrolled in elementwise ops: no
-    LAPACK call (each costs ~10 us on CPU, more than the arithmetic of a 4 x 4 system)."""
-    n = A.shape[0]
-    L = [[None] * n for _ in range(n)]
-    for j in range(n):
-        acc = A[j, j] - sum(L[j][k] * L[j][k] for k in range(j))
-        L[j][j] = jnp.sqrt(acc)
-        for i in range(j + 1, n):
-            L[i][j] = (A[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
-    y = [None] * n
-    for i in range(n):
-        y[i] = (b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
-    return jnp.stack(x)
+def residual_and_jacobian(q: Array, x: Array, s: Array, wv: Array, K: camera.Intrinsics, geom: kin.Geometry,
+                          cP_star: Array, min_depth: float) -> tuple[Array, Array]:
+    """The weighted reprojection residual r(q) = (predicted_pixels(q) - s) * wv (8,) and its
+    analytic Jacobian dr/dq (8, 4) (what ``jax.jacfwd`` of the residual gives, to round-off;
+    tests/test_goal_guidance.py). With Q_i = camera_offset + R_opt P*_i and o = pan_offset +
+    tilt_offset, the virtual chain at pan 0 is bP_i(phi) = o + Ry(phi) Q_i and
+    W_i = Rz(yaw) bP_i + [gx, gy, 0], so dW/dgx = e_x, dW/dgy = e_y, dW/dyaw = Rz'(yaw) bP_i,
+    dW/dphi = Rz(yaw) Ry'(phi) Q_i; then cP = cRw (W - p_c) and the pinhole's quotient rule (eq. 3;
+    a point behind ``min_depth`` keeps the clamped depth, as :func:`camera.project`). Forward-mode
+    autodiff through the 4 x 4 pose chains cost 0.23 ms of the step's goal estimate."""
+    dtype = s.dtype
+    wMc = kin.camera_pose(x, geom)
+    cRw, p_c = wMc[:3, :3].T, wMc[:3, 3]
+    Q = geom.camera_offset[:, None] + kin.R_OPT.astype(dtype) @ cP_star  # (3, 4)
+    o = geom.pan_offset + geom.tilt_offset
+    gx, gy, yaw, phi = q[0], q[1], q[2], q[3]
+    cy_, sy_ = jnp.cos(yaw), jnp.sin(yaw)
+    cp_, sp_ = jnp.cos(phi), jnp.sin(phi)
+    # bP = o + Ry(phi) Q, dbP/dphi = Ry'(phi) Q (rows: x, y, z)
+    bx = o[0] + cp_ * Q[0] + sp_ * Q[2]
+    by = o[1] + Q[1]
+    bz = o[2] - sp_ * Q[0] + cp_ * Q[2]
+    dbx = -sp_ * Q[0] + cp_ * Q[2]
+    dbz = -cp_ * Q[0] - sp_ * Q[2]
+    W = jnp.stack([cy_ * bx - sy_ * by + gx, sy_ * bx + cy_ * by + gy, bz])  # (3, 4)
+    zero, one = jnp.zeros_like(bx), jnp.ones_like(bx)
+    dW = jnp.stack([  # (4 unknowns, 3, 4 points)
+        jnp.stack([one, zero, zero]),
+        jnp.stack([zero, one, zero]),
+        jnp.stack([-sy_ * bx - cy_ * by, cy_ * bx - sy_ * by, zero]),
+        jnp.stack([cy_ * dbx, sy_ * dbx, dbz]),
+    ])
+    # products as broadcast sums: XLA fuses these, where a dot of a few elements became a library call
+    cP = jnp.sum(cRw[:, :, None] * (W - p_c[:, None])[None], axis=1)  # (3, 4)
+    dcP = jnp.sum(cRw[None, :, :, None] * dW[:, None], axis=2)  # (4, 3, 4)
+    finite = jnp.all(jnp.isfinite(cP), axis=0)
+    X = jnp.where(finite, cP[0], 0.0)
+    Y = jnp.where(finite, cP[1], 0.0)
+    Z = jnp.where(finite, cP[2], 1.0)
+    front = (Z > min_depth) & finite
+    Zs = jnp.where(front, Z, min_depth)
+    iz = 1.0 / Zs
+    u = K.fx * X * iz + K.cx
+    v = K.fy * Y * iz + K.cy
+    dZ = jnp.where(front, dcP[:, 2], 0.0)  # (4, 4)
+    du = K.fx * (dcP[:, 0] - X * iz * dZ) * iz
+    dv = K.fy * (dcP[:, 1] - Y * iz * dZ) * iz
+    du, dv = jnp.where(finite, du, 0.0), jnp.where(finite, dv, 0.0)
+    r = (jnp.stack([u, v], -1).reshape(-1) - s) * wv
+    J = jnp.stack([du, dv], -1).reshape(4, -1).T * wv[:, None]  # (8, 4)
+    return r, J
 
 
 def gauss_newton(q: Array, x: Array, s: Array, visible: Array, K: camera.Intrinsics, geom: kin.Geometry, cP_star: Array,
                  min_depth: float, iterations, damping: float = 1e-6, max_iterations: int | None = None) -> Array:
-    """``iterations`` damped Gauss-Newton steps on the visible reprojection residuals (pixels).
+    """``iterations`` damped Gauss-Newton steps on the visible reprojection residuals (pixels),
+    with the analytic Jacobian of :func:`residual_and_jacobian`.
     ``q`` may carry leading batch axes (several starts solved in one loop); ``iterations`` is then
     an array of the same leading shape (each start frozen after its own count) and the loop runs
     ``max_iterations`` (static) times."""
     wv = jnp.repeat(visible.astype(s.dtype), 2)
     eye = jnp.eye(4, dtype=s.dtype)
 
-    def res(qq):
-        return (predicted_pixels(qq, x, K, geom, cP_star, min_depth) - s) * wv
-
     def gn_step(qq):
-        r = res(qq)
-        J = jax.jacfwd(res)(qq)
-        JtJ = J.T @ J
+        r, J = residual_and_jacobian(qq, x, s, wv, K, geom, cP_star, min_depth)
+        JtJ = jnp.sum(J[:, :, None] * J[:, None, :], axis=0)  # J^T J and J^T r as sums (fused, no dot call)
         lam = damping * (jnp.trace(JtJ) / 4.0 + 1.0)
-        dq = -solve_spd(JtJ + lam * eye, J.T @ r)
+        dq = -solve_spd(JtJ + lam * eye, jnp.sum(J * r[:, None], axis=0))
         # trust region: at most 1 m and 0.3 rad per iteration
         scale = jnp.minimum(1.0, 1.0 / jnp.maximum(jnp.linalg.norm(dq[:2]), 1e-9))
         scale = jnp.minimum(scale, 0.3 / jnp.maximum(jnp.max(jnp.abs(dq[2:])), 1e-9))
