@@ -254,6 +254,25 @@ def test_inverse_variants():
     np.testing.assert_allclose(np.asarray(qp_active_set.inv_gauss_jordan(Hodd) @ Hodd), np.eye(49), atol=1e-10)
     with pytest.raises(ValueError):
         qp_active_set.inverse(H, "nope")
+    # the uncoupled slack tail (QPSettings.diagonal_tail, what the MPC declares): the same inverse,
+    # and a broken promise gives NaN (status NONFINITE), never a wrong inverse
+    np.testing.assert_allclose(np.asarray(qp_active_set.inverse_with_diagonal_tail(H, "chol_jnp", 10)),
+                               np.asarray(qp_active_set.inverse(H, "chol_jnp")), rtol=1e-12, atol=1e-14)
+    coupled = H.at[3, 45].set(0.1).at[45, 3].set(0.1)
+    assert np.all(np.isnan(np.asarray(qp_active_set.inverse_with_diagonal_tail(coupled, "chol_jnp", 10))))
+    with pytest.raises(ValueError, match="diagonal_tail 51"):
+        qp_active_set.inverse_with_diagonal_tail(H, "chol_jnp", 51)
+
+
+def test_diagonal_tail_solves_equal_dense_and_refuse_a_coupled_tail():
+    H, f, C, d = (np.asarray(a) for a in structured_batch(8))
+    tail = jax.jit(jax.vmap(lambda *a: qp.solve(*a, settings=AS.replace(diagonal_tail=10))))
+    dense, ours = _vsolve(H, f, C, d), tail(H, f, C, d)
+    assert np.all(np.asarray(ours.status) == qp.SOLVED)
+    np.testing.assert_allclose(np.asarray(ours.x), np.asarray(dense.x), rtol=1e-10, atol=1e-10)
+    Hc = H.copy()
+    Hc[:, 2, 47] = Hc[:, 47, 2] = 0.05
+    assert np.all(np.asarray(tail(Hc, f, C, d).status) == qp.NONFINITE)
 
 
 @pytest.mark.parametrize("backend", ["daqp", "osqp"])

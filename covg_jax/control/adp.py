@@ -24,7 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from covg_jax.control.spd import clamp_log_eigs, condition_number, expm_sym, logm_spd, sym
+from covg_jax.control.spd import clamp_log_eigs, clamp_log_eigs_eig, expm_sym, expm_sym_eig, logm_spd, sym
+from covg_jax.model.numerics import safe_sqrt
 
 __all__ = [
     "margins",
@@ -96,9 +97,16 @@ def margins(s, image_w, image_h, border_px, A_g, u, u_min, u_max, d_min, d_scale
     A_g = jnp.asarray(A_g, dtype)
     finite_A = jnp.all(jnp.isfinite(A_g))
     A_safe = jnp.where(jnp.isfinite(A_g), A_g, 0.0)
-    lam = jnp.linalg.eigvalsh(sym(A_safe.T @ A_safe))
-    lmax = lam[-1]
-    lmin = jnp.maximum(lam[0], 0.0)
+    G = sym(A_safe.T @ A_safe)
+    if G.shape == (2, 2):  # pan + tilt: the 2 x 2 eigenvalues in closed form (no LAPACK call)
+        half_tr, half_diff, b = 0.5 * (G[0, 0] + G[1, 1]), 0.5 * (G[0, 0] - G[1, 1]), G[0, 1]
+        lmax = half_tr + safe_sqrt(half_diff * half_diff + b * b)
+        det = G[0, 0] * G[1, 1] - b * b
+        lmin = jnp.maximum(det, 0.0) / jnp.where(lmax > 0, lmax, 1.0)  # det / lmax: no cancellation
+    else:
+        lam = jnp.linalg.eigvalsh(G)
+        lmax = lam[-1]
+        lmin = jnp.maximum(lam[0], 0.0)
     ratio = jnp.where(lmax > 0, lmin / jnp.where(lmax > 0, lmax, 1.0), 0.0)
     # sqrt with a safe gradient at 0
     ratio_pos = ratio > 0
@@ -263,6 +271,14 @@ def p_pair(critic: CriticParams) -> tuple[jax.Array, jax.Array]:
     return P[0], P[1]
 
 
+def p_pair_from_update(critic: CriticParams, info: "TDInfo") -> tuple[jax.Array, jax.Array]:
+    """``(P_risk, P_safe)`` of ``critic``, the critic :func:`td_update` returned with ``info``
+    (or one that equals it to round-off), from the update's eigendecomposition: the same values as
+    :func:`p_pair` without a second ``eigh``; derivatives w.r.t. ``critic`` as :func:`p_pair`'s."""
+    P = expm_sym_eig(jnp.stack([critic.L_risk, critic.L_safe]), info.log_eigs, info.eigvecs)
+    return P[0], P[1]
+
+
 def value(critic: CriticParams, e, kappa) -> jax.Array:
     """Quadratic critic ``V(e, kappa) = e^T P_track(kappa) e`` (eq. 45)."""
     e = jnp.asarray(e)
@@ -317,7 +333,10 @@ class TDInfo:
     Fields: ``delta`` (raw TD error, eq. 47), ``delta_normalised`` (``delta / e_scale^2``),
     ``delta_used`` (after clipping; 0 when skipped), ``step_norm`` (Frobenius norm of the joint
     step before clipping), ``step_clipped`` (bool), ``skipped`` (bool: non-finite delta or
-    gradient, no update), ``cond_risk``, ``cond_safe`` (condition numbers after the update).
+    gradient, no update), ``cond_risk``, ``cond_safe`` (condition numbers after the update),
+    ``log_eigs`` (2, n), ``eigvecs`` (2, n, n): the eigendecomposition of the new ``(L_risk,
+    L_safe)``, so that ``P = V diag(exp(w)) V^T`` needs no further ``eigh``
+    (:func:`p_pair_from_update`).
     """
 
     delta: jax.Array
@@ -328,6 +347,8 @@ class TDInfo:
     skipped: jax.Array
     cond_risk: jax.Array
     cond_safe: jax.Array
+    log_eigs: jax.Array
+    eigvecs: jax.Array
 
 
 @struct.dataclass
@@ -399,8 +420,10 @@ def td_update(critic: CriticParams, e, kappa, cost, e_next, kappa_next, settings
     factor = jnp.where(ok, factor, 0.0)
     S_r = jnp.where(ok, S_r, 0.0) * factor
     S_s = jnp.where(ok, S_s, 0.0) * factor
-    L_rs = clamp_log_eigs(sym(jnp.stack([critic.L_risk + S_r, critic.L_safe + S_s])), s.log_eig_min, s.log_eig_max)
-    L_r, L_s = L_rs[0], L_rs[1]  # one batched eigendecomposition for both
+    # one batched eigendecomposition for both; it also gives P' (p_pair_from_update) and cond(P')
+    L_rs, w_rs, V_rs = clamp_log_eigs_eig(sym(jnp.stack([critic.L_risk + S_r, critic.L_safe + S_s])), s.log_eig_min, s.log_eig_max)
+    L_r, L_s = L_rs[0], L_rs[1]
+    cond = jnp.exp(jnp.max(w_rs, axis=-1) - jnp.min(w_rs, axis=-1))  # cond(expm(L')) = exp(w_max - w_min)
     new = CriticParams(L_risk=L_r, L_safe=L_s)
     info = TDInfo(
         delta=delta_raw,
@@ -409,8 +432,10 @@ def td_update(critic: CriticParams, e, kappa, cost, e_next, kappa_next, settings
         step_norm=norm,
         step_clipped=ok & (norm > s.step_clip),
         skipped=~ok,
-        cond_risk=condition_number(expm_sym(L_r)),
-        cond_safe=condition_number(expm_sym(L_s)),
+        cond_risk=cond[0],
+        cond_safe=cond[1],
+        log_eigs=w_rs,
+        eigvecs=V_rs,
     )
     return new, delta_raw, info
 

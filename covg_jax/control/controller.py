@@ -150,7 +150,8 @@ def init_state(cfg: Config, params: ControllerParams, obs: Observation | None = 
 
 
 def qp_settings(cfg: Config, dtype=jnp.float64) -> qp.QPSettings:
-    """QP settings from the config (``qp.max_iter_float32`` iterations in float32); the tolerance is
+    """QP settings from the config (``qp.max_iter_float32`` iterations in float32, the slack block
+    declared uncoupled: ``diagonal_tail``); the tolerance is
     floored at 1e3 eps of ``dtype`` and the
     violation tolerance (rows are in scaled units: pixels / pixel_scale, m, m/s, rad) at 1e-6 in
     float64 and 1e-3 in float32."""
@@ -159,7 +160,8 @@ def qp_settings(cfg: Config, dtype=jnp.float64) -> qp.QPSettings:
     tol = max(q.tol, 1e3 * eps)
     f32 = eps > 1e-10
     return qp.QPSettings(
-        backend=q.backend, max_iter=q.max_iter_float32 if f32 else q.max_iter, tol=tol, violation_tol=1e-6 if eps < 1e-10 else 1e-3, loop=q.loop
+        backend=q.backend, max_iter=q.max_iter_float32 if f32 else q.max_iter, tol=tol, violation_tol=1e-6 if eps < 1e-10 else 1e-3, loop=q.loop,
+        diagonal_tail=cfg.controller.horizon,  # the FOV slacks sigma_i: uncoupled in H (mpc.assemble)
     )
 
 
@@ -272,10 +274,15 @@ def prepare(
     # repeated eigenvalues, e.g. P = I, are NaN).
     sg = jax.lax.stop_gradient
     critic_sg = sg(cstate.critic)
-    critic_new, td_delta, _ = adp.td_update(critic_sg, sg(cstate.e_prev), sg(cstate.kappa_prev), sg(cstate.cost_prev), sg(e), sg(kappa), tds)
+    critic_new, td_delta, td_info = adp.td_update(critic_sg, sg(cstate.e_prev), sg(cstate.kappa_prev), sg(cstate.cost_prev), sg(e), sg(kappa), tds)
     increment = jax.tree_util.tree_map(lambda a, b: jnp.where(learn, a - b, 0.0), critic_new, critic_sg)
     critic = jax.tree_util.tree_map(lambda a, d: a + d, cstate.critic, increment)
-    P_track = adp.p_track(critic, kappa if c.adp.enabled else jnp.ones((), dtype))
+    # P_track (eq. 46) of the updated critic from the TD step's own eigendecomposition (no second
+    # eigh); without a step, of the critic as it was (whose eigh the TD step's value already needs)
+    P_new, P_old = adp.p_pair_from_update(critic, td_info), adp.p_pair(cstate.critic)
+    P_r, P_s = (jnp.where(learn, a, b) for a, b in zip(P_new, P_old))
+    kap = kappa if c.adp.enabled else jnp.ones((), dtype)
+    P_track = (1.0 - kap) * P_r + kap * P_s
 
     # 5. VICG
     wRc = kin.camera_pose(x, geom)[:3, :3]

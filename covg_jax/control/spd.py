@@ -37,6 +37,8 @@ __all__ = [
     "expm_sym",
     "logm_spd",
     "clamp_log_eigs",
+    "clamp_log_eigs_eig",
+    "expm_sym_eig",
     "condition_number",
     "is_spd",
 ]
@@ -134,6 +136,20 @@ def expm_sym(L: jax.Array) -> jax.Array:
     return _expm_core(sym(L))
 
 
+@jax.custom_jvp
+def expm_sym_eig(L: jax.Array, w: jax.Array, V: jax.Array) -> jax.Array:
+    """:func:`expm_sym` of ``L`` given its eigendecomposition ``sym(L) = V diag(w) V^T`` (e.g. the
+    one :func:`clamp_log_eigs_eig` returns): no second ``eigh``. The derivative w.r.t. ``L`` is the
+    same Daleckii-Krein rule; ``w`` and ``V`` are taken as constants (they must describe ``L``)."""
+    return _reconstruct(V, jnp.exp(w))
+
+
+@expm_sym_eig.defjvp
+def _expm_sym_eig_jvp(primals, tangents):
+    (L, w, V), (dL, _, _) = primals, tangents
+    return _reconstruct(V, jnp.exp(w)), _dk_apply(V, _dd_exp(w), dL)
+
+
 def logm_spd(P: jax.Array) -> jax.Array:
     """Principal matrix logarithm of the SPD matrix ``sym(P)``: ``V diag(log(p)) V^T``.
 
@@ -191,6 +207,35 @@ def clamp_log_eigs(L: jax.Array, lo, hi) -> jax.Array:
     lo = jnp.asarray(lo, L.dtype) * jnp.ones(L.shape[:-2], L.dtype)
     hi = jnp.asarray(hi, L.dtype) * jnp.ones(L.shape[:-2], L.dtype)
     return _clamp_core(L, lo, hi)
+
+
+@jax.custom_jvp
+def _clamp_eig_core(L, lo, hi):
+    w, V = jnp.linalg.eigh(L)
+    wc = jnp.clip(w, lo[..., None], hi[..., None])
+    return _reconstruct(V, wc), wc, V
+
+
+@_clamp_eig_core.defjvp
+def _clamp_eig_core_jvp(primals, tangents):
+    (L, lo, hi), (dL, dlo, dhi) = primals, tangents
+    w, V = jnp.linalg.eigh(L)
+    lo1, hi1 = lo[..., None], hi[..., None]
+    wc = jnp.clip(w, lo1, hi1)
+    dout = _dk_apply(V, _clip_dd(w, lo1[..., None], hi1[..., None]), dL)
+    dw = (w < lo1).astype(w.dtype) * jnp.expand_dims(dlo, -1) + (w > hi1).astype(w.dtype) * jnp.expand_dims(dhi, -1)
+    dout = dout + _reconstruct(V, dw)
+    return (_reconstruct(V, wc), wc, V), (dout, jnp.zeros_like(wc), jnp.zeros_like(V))
+
+
+def clamp_log_eigs_eig(L: jax.Array, lo, hi) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """:func:`clamp_log_eigs` and the eigendecomposition of its result, ``(L', w', V)`` with
+    ``L' = V diag(w') V^T`` (from the one ``eigh`` the clamp needs; ``w'`` and ``V`` carry no
+    derivative: use them for :func:`expm_sym_eig`, whose derivative goes through ``L'``)."""
+    L = sym(L)
+    lo = jnp.asarray(lo, L.dtype) * jnp.ones(L.shape[:-2], L.dtype)
+    hi = jnp.asarray(hi, L.dtype) * jnp.ones(L.shape[:-2], L.dtype)
+    return _clamp_eig_core(L, lo, hi)
 
 
 def condition_number(P: jax.Array) -> jax.Array:

@@ -130,6 +130,11 @@ class QPSettings:
     # daqp / osqp (host callbacks): primal feasibility tolerance of daqp (its default), eps_abs =
     # eps_rel of osqp (which then polishes: solutions exact to round-off once the active set is found)
     host_tol: float = struct.field(pytree_node=False, default=1e-6)
+    # active_set: the last ``diagonal_tail`` variables are uncoupled in H (H diagonal on them, no
+    # cross terms with the others: the MPC's slacks), so H^{-1} is the inverse of the leading block
+    # and the reciprocals of the tail (a problem that breaks the promise gets a non-finite H^{-1}:
+    # status NONFINITE, never a wrong x). 0: a dense inverse
+    diagonal_tail: int = struct.field(pytree_node=False, default=0)
 
     def replace_(self, **kw) -> "QPSettings":  # convenience alias of flax's .replace
         return self.replace(**kw)
@@ -561,7 +566,8 @@ def _active_set_forward(H, f, C, d, warm_x, settings: QPSettings):
     from covg_jax.solvers import qp_active_set
 
     def fwd(H, f, C, d):
-        return qp_active_set.forward(H, f, C, d, linear_solver=settings.linear_solver, max_iter=settings.active_set_max_iter)
+        return qp_active_set.forward(H, f, C, d, linear_solver=settings.linear_solver, max_iter=settings.active_set_max_iter,
+                                     diagonal_tail=settings.diagonal_tail)
 
     mode = settings.active_set_batching
     if mode not in ("auto", "sequential", "vmap"):

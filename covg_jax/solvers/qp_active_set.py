@@ -126,6 +126,28 @@ def inverse(H: Array, linear_solver: str) -> Array:
     raise ValueError(f"unknown linear_solver {linear_solver!r}")
 
 
+def inverse_with_diagonal_tail(H: Array, linear_solver: str, tail: int) -> Array:
+    """H^{-1} for H = blockdiag(H_lead, diag(h_tail)) (the last ``tail`` variables uncoupled): the
+    leading block's inverse (a 40 x 40 sweep instead of 50 x 50 for the MPC at H = 10) and the
+    tail's reciprocals. If H is not of that form (a nonzero off-diagonal entry in a tail column; H
+    is symmetric) the result is NaN, which the solver reports as non-finite: the structure is a promise of the
+    caller (``QPSettings.diagonal_tail``), checked, never assumed silently."""
+    n = H.shape[0]
+    if tail <= 0:
+        return inverse(H, linear_solver)
+    if tail > n:
+        raise ValueError(f"diagonal_tail {tail} exceeds the number of variables {n}")
+    k = n - tail
+    # the promise, checked on the tail columns (H is symmetric, as the solver assumes throughout):
+    # nothing off the diagonal
+    off = jnp.sum(jnp.abs(H[:, k:]), axis=0) - jnp.abs(jnp.diag(H)[k:])
+    coupled = jnp.max(off) > 0
+    lead = inverse(H[:k, :k], linear_solver) if k else jnp.zeros((0, 0), H.dtype)
+    tail_inv = jnp.concatenate([jnp.zeros(k, H.dtype), 1.0 / jnp.diag(H)[k:]])
+    Hi = jnp.pad(lead, ((0, tail), (0, tail))) + jnp.diag(tail_inv)
+    return jnp.where(coupled, jnp.nan, Hi)
+
+
 # ----------------------------------------------------------------------------------------------
 # the solver
 
@@ -181,8 +203,9 @@ def _refine(H, f, C, d, S, x, lam, idx, steps: int):
 
 
 def forward(H, f, C, d, warm_x=None, linear_solver: str = "chol_jnp", max_iter: int = 0, bulk: bool = True,
-            refine: int = 2, rounds: int = 3, norm: str = "jacobi"):
+            refine: int = 2, rounds: int = 3, norm: str = "jacobi", diagonal_tail: int = 0):
     """Solve the QP; returns (x, s, z, iterations). ``warm_x`` is not used (see `covg_jax.qp`).
+    ``diagonal_tail``: the last variables that H does not couple (:func:`inverse_with_diagonal_tail`).
 
     ``rounds``: the dual loop runs until it finds no violated row, then x and the multipliers are
     refined on the working set (``refine`` steps) and the rows checked again; a row that the
@@ -198,7 +221,7 @@ def forward(H, f, C, d, warm_x=None, linear_solver: str = "chol_jnp", max_iter: 
     slots = jnp.arange(n)
     rows = jnp.arange(m)
 
-    Hi = inverse(H, linear_solver)
+    Hi = inverse_with_diagonal_tail(H, linear_solver, diagonal_tail)
     x0 = -(Hi @ f)
     # row statistics of C from one elementwise pass and one product (separate reductions over the
     # 390 x 50 C cost more on XLA:CPU, which splits them over threads): |C_i|^2 in the metric
