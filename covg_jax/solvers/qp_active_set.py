@@ -290,14 +290,18 @@ def forward(H, f, C, d, warm_x=None, linear_solver: str = "chol_jnp", max_iter: 
         # add j to a free slot q: S -= [z; r - e_q] z^T / (n_j^T z)
         q = jnp.argmin(occ).astype(jnp.int32)  # a free slot (one exists when j is independent of W)
         e_q = (slots == q).astype(dtype)
-        # drop slot q1: S += [p; -Pt H p] p^T / (p^T H p), p = Pt[q1]
-        p = S[n + q1]
-        hp = H @ p
-        Pthp = S[n:] @ hp
-        php = p @ hp
-        left = jnp.where(add, jnp.concatenate([z, r - e_q]) / jnp.where(indep, nz, 1.0),
-                         -jnp.concatenate([p, -Pthp]) / jnp.where(php > 0, php, 1.0))
-        right = jnp.where(add, z, p)
+        # drop slot q1: S += [p; -Pt H p] p^T / (p^T H p), p = Pt[q1]; its two products only on a
+        # drop (a conditional: most changes are adds, and unbatched on CPU only one branch runs)
+        def drop_vectors():
+            p = S[n + q1]
+            hp = H @ p
+            php = p @ hp
+            return -jnp.concatenate([p, -(S[n:] @ hp)]) / jnp.where(php > 0, php, 1.0), p
+
+        def add_vectors():
+            return jnp.concatenate([z, r - e_q]) / jnp.where(indep, nz, 1.0), z
+
+        left, right = jax.lax.cond(add, add_vectors, drop_vectors)
         S_n = S - jnp.where(go, 1.0, 0.0) * jnp.outer(left, right)
         kill = drop & (slots == q1)
         S_n = jnp.where(jnp.concatenate([jnp.zeros(n, bool), kill])[:, None], 0.0, S_n)
