@@ -260,17 +260,22 @@ def test_goal_residual_jacobian_matches_forward_mode(x64):
     geom = kin.Geometry.from_config(cfg.robot, jnp.float64)
     cP = goal.target_in_desired_camera(K, scene.s_star, scene.Z_star)
     rng = np.random.default_rng(3)
-    behind = 0
-    for _ in range(60):
-        x = jnp.asarray(rng.normal(size=5) * [2, 2, 3, 1, 0.3])
-        q = jnp.asarray(rng.normal(size=4) * [3, 3, 3, 0.4])
-        s = jnp.asarray(rng.uniform(0, 600, 8))
-        wv = jnp.repeat(jnp.asarray(rng.uniform(size=4) < 0.8, jnp.float64), 2)
+    n = 60
+    X = jnp.asarray(rng.normal(size=(n, 5)) * [2, 2, 3, 1, 0.3])
+    Q = jnp.asarray(rng.normal(size=(n, 4)) * [3, 3, 3, 0.4])
+    S = jnp.asarray(rng.uniform(0, 600, (n, 8)))
+    WV = jnp.repeat(jnp.asarray(rng.uniform(size=(n, 4)) < 0.8, jnp.float64), 2, axis=1)
+
+    def both(q, x, s, wv):  # one compiled program for all samples (eager dispatch was most of the time)
         res = lambda qq: (goal.predicted_pixels(qq, x, K, geom, cP, cfg.camera.min_depth) - s) * wv  # noqa: E731
         r, J = goal.residual_and_jacobian(q, x, s, wv, K, geom, cP, cfg.camera.min_depth)
-        np.testing.assert_allclose(np.asarray(r), np.asarray(res(q)), rtol=1e-12, atol=1e-9)
-        np.testing.assert_allclose(np.asarray(J), np.asarray(jax.jacfwd(res)(q)), rtol=1e-10, atol=1e-9)
-        behind += int(np.any(np.asarray(kin.points_in_camera(x, geom, goal.world_target(q, geom, cP))[2]) <= cfg.camera.min_depth))
+        depth = kin.points_in_camera(x, geom, goal.world_target(q, geom, cP))[2]
+        return r, J, res(q), jax.jacfwd(res)(q), jnp.any(depth <= cfg.camera.min_depth)
+
+    r, J, r_ref, J_ref, is_behind = jax.jit(jax.vmap(both))(Q, X, S, WV)
+    np.testing.assert_allclose(np.asarray(r), np.asarray(r_ref), rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(J), np.asarray(J_ref), rtol=1e-10, atol=1e-9)
+    behind = int(np.sum(np.asarray(is_behind)))
     assert behind > 0  # the clamped-depth branch was exercised
 
 

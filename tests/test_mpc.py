@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import clarabel
 import pytest
+import scipy.linalg
 import scipy.sparse as sp
 
 from covg_jax.control import controller as ctl, mpc
@@ -48,9 +49,15 @@ def test_assembled_qps_agree_with_reference_solver():
     n = probs.H.shape[0]
     assert n >= 1000
     assert probs.C.shape[1:] == (mpc.num_rows(CFG.controller.horizon), 5 * CFG.controller.horizon)
-    # Hessian symmetric positive definite by construction
-    eig_min = np.linalg.eigvalsh(np.asarray(probs.H)).min(axis=1)
-    assert eig_min.min() > 0
+    # Hessian finite, symmetric positive definite by construction
+    H_all = np.asarray(probs.H)
+    bad = np.flatnonzero(~np.isfinite(H_all).all(axis=(1, 2)))
+    assert bad.size == 0, f"non-finite Hessians in problems {bad[:10]}"
+    np.testing.assert_allclose(H_all, np.swapaxes(H_all, 1, 2), rtol=0, atol=1e-9 * np.abs(H_all).max())
+    # one matrix at a time through scipy (numpy's batched eigvalsh once raised a spurious
+    # 'did not converge' on finite input under the two-worker suite; not reproducible alone)
+    eig_min = np.array([scipy.linalg.eigvalsh(h).min() for h in H_all])
+    assert eig_min.min() > 0, eig_min.min()
     sols = jax.jit(jax.vmap(lambda H, f, C, d: qp.solve(H, f, C, d, ctl.qp_settings(CFG, DT))))(probs.H, probs.f, probs.C, probs.d)
     x = np.asarray(sols.x)
     assert np.all(np.isfinite(x))
