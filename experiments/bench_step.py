@@ -4,9 +4,11 @@ share of it (paper A: the loop budget is 20 ms at 50 Hz; our goal is a median <=
     python experiments/bench_step.py [--config paper_sim] [--repeats 300] [--backend ipm]
                                      [--methods covg_mpc,covg_mpc_paper]
 
-Every method runs in the same process (the default controller and paper A's method as printed,
-so the two can be compared as a ratio on a noisy machine). Prints a table, then as its last line
-one JSON object with the figures (keys of methods after the first carry its name).
+Every method and dtype of a horizon runs in the same process, timed interleaved (blocks of 10
+calls of each in turn, ``benchtime.time_interleaved``), so the default controller and paper A's
+method as printed see the same noise of a shared machine and their ratio is a paired figure.
+Prints a table, then as its last line one JSON object with the figures (keys of methods after
+the first carry its name).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
-from benchtime import time_calls  # experiments/benchtime.py (the script folder is on sys.path)
+from benchtime import time_interleaved  # experiments/benchtime.py (the script folder is on sys.path)
 
 jax.config.update("jax_enable_x64", True)
 
@@ -28,12 +30,9 @@ from covg_jax.config import replace, resolve_config  # noqa: E402
 from covg_jax.model.scene import scene_from_config  # noqa: E402
 
 
-def median_ms(fn, args, repeats):
-    times = time_calls(fn, *args, repeats=repeats, warmup=2)  # compile + warm
-    return 1e3 * float(np.median(times)), 1e3 * float(np.percentile(times, 99))
-
-
-def bench(cfg, dtype, repeats):
+def calls(cfg, dtype):
+    """The three jitted calls of one (method, dtype) with their arguments: the whole step, the
+    assembly alone (``prepare``: sense -> learn -> guide -> the QP's data) and the QP solve alone."""
     scene = scene_from_config(cfg, dtype)
     params = ctl.init_params(cfg, dtype)
     obs, _ = sim.sense(cfg, scene, scene.start_state, jnp.zeros((), dtype), jax.random.PRNGKey(0))
@@ -41,14 +40,28 @@ def bench(cfg, dtype, repeats):
     # one step first so that the state has a previous transition (TD and depth run)
     step = jax.jit(lambda p, c, o: ctl.step(cfg, p, c, o, scene.s_star, scene.Z_star))
     _, cs, _ = step(params, cs, obs)
-    step_ms, step_p99 = median_ms(step, (params, cs, obs), repeats)
     prep = jax.jit(lambda p, c, o: ctl.prepare(cfg, p, c, o, scene.s_star, scene.Z_star).problem)
-    prep_ms, _ = median_ms(prep, (params, cs, obs), repeats)
     prob = prep(params, cs, obs)
     settings = ctl.qp_settings(cfg, dtype)
     solve = jax.jit(lambda H, f, C, d: qp.solve(H, f, C, d, settings).x)
-    qp_ms, _ = median_ms(solve, (prob.H, prob.f, prob.C, prob.d), repeats)
-    return dict(step_ms=step_ms, step_p99_ms=step_p99, assemble_ms=prep_ms, qp_ms=qp_ms, n=int(prob.H.shape[0]), m=int(prob.C.shape[0]))
+    return (dict(step=(step, (params, cs, obs)), assembly=(prep, (params, cs, obs)), qp=(solve, (prob.H, prob.f, prob.C, prob.d))),
+            (int(prob.H.shape[0]), int(prob.C.shape[0])))
+
+
+def bench(cfgs: dict, repeats: int) -> dict:
+    """Median / p99 ms of every (method, dtype) of ``cfgs`` ((method, dtype name, dtype) -> config),
+    all timed interleaved (``benchtime.time_interleaved``): the methods' ratios are paired."""
+    every, shapes = {}, {}
+    for key, cfg in cfgs.items():
+        cs, shapes[key] = calls(cfg, key[2])
+        every.update({(key, part): c for part, c in cs.items()})
+    t = time_interleaved(every, repeats=repeats, warmup=2)  # compile + warm
+    out = {}
+    for key in cfgs:
+        med = {part: 1e3 * float(np.median(t[(key, part)])) for part in ("step", "assembly", "qp")}
+        out[key] = dict(step_ms=med["step"], step_p99_ms=1e3 * float(np.percentile(t[(key, "step")], 99)),
+                        assemble_ms=med["assembly"], qp_ms=med["qp"], n=shapes[key][0], m=shapes[key][1])
+    return out
 
 
 def main():
@@ -77,13 +90,14 @@ def main():
     for h in horizons:
         hbase = base if h is None else replace(base, **{"controller.horizon": h})
         hs = "" if h is None else f"_H{h}"
+        dts = (("float64", jnp.float64), ("float32", jnp.float32))
+        res = bench({(method, name, dt): controllers.configure(hbase, method) for method in methods for name, dt in dts}, args.repeats)
         for i, method in enumerate(methods):
-            cfg = controllers.configure(hbase, method)
             suffix = ("" if i == 0 else f"_{method}") + hs
-            for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
-                r = bench(cfg, dt, args.repeats)
+            for name, dt in dts:
+                r = res[(method, name, dt)]
                 share = r["qp_ms"] / r["step_ms"]
-                print(f"{method:15s} {cfg.controller.horizon:3d} {name:8s} {r['step_ms']:10.3f}ms {r['step_p99_ms']:8.3f}ms "
+                print(f"{method:15s} {h or base.controller.horizon:3d} {name:8s} {r['step_ms']:10.3f}ms {r['step_p99_ms']:8.3f}ms "
                       f"{r['assemble_ms']:8.3f}ms {r['qp_ms']:8.3f}ms {100 * share:8.1f}%  ({r['n']}, {r['m']})", flush=True)
                 out.update({
                     f"median_step_ms_{name}{suffix}": round(r["step_ms"], 4),
