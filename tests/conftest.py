@@ -45,3 +45,18 @@ try:
         jax.clear_caches()
 except ImportError:
     pass
+
+
+# The longest test files first (pytest-xdist `--dist loadfile` hands files to the two workers in
+# collection order, one at a time as a worker frees up): with the longest last, one worker ran
+# its last file for minutes while the other sat idle. Longest-first is the classic list
+# scheduling that bounds that tail. Sums of per-test durations of a fresh-clone run (2026-12-23,
+# `pytest --durations=60`), longest first; files not listed keep their order after these.
+HEAVY_FILES = ("test_sweep.py", "test_goal_guidance.py", "test_distributed.py", "test_mpc.py", "test_train.py",
+               "test_qp_structured.py", "test_nmpc_solver.py", "test_bag.py", "test_segments.py", "test_export.py",
+               "test_qp_solver.py", "test_faults.py", "test_reproduce.py", "test_system.py", "test_cli.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(HEAVY_FILES)}
+    items.sort(key=lambda item: rank.get(os.path.basename(str(item.fspath)), len(HEAVY_FILES)))  # stable: order within a file kept
