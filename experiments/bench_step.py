@@ -49,11 +49,11 @@ def calls(cfg, dtype):
 
 
 def bench(cfgs: dict, repeats: int) -> dict:
-    """Median / p99 ms of every (method, dtype) of ``cfgs`` ((method, dtype name, dtype) -> config),
-    all timed interleaved (``benchtime.time_interleaved``): the methods' ratios are paired."""
+    """Median / p99 ms of every (method, dtype) of ``cfgs`` ((method, dtype name) -> config), all
+    timed interleaved (``benchtime.time_interleaved``): the methods' ratios are paired."""
     every, shapes = {}, {}
     for key, cfg in cfgs.items():
-        cs, shapes[key] = calls(cfg, key[2])
+        cs, shapes[key] = calls(cfg, getattr(jnp, key[1]))
         every.update({(key, part): c for part, c in cs.items()})
     t = time_interleaved(every, repeats=repeats, warmup=2)  # compile + warm
     out = {}
@@ -90,14 +90,14 @@ def main():
     for h in horizons:
         hbase = base if h is None else replace(base, **{"controller.horizon": h})
         hs = "" if h is None else f"_H{h}"
-        dts = (("float64", jnp.float64), ("float32", jnp.float32))
-        res = bench({(method, name, dt): controllers.configure(hbase, method) for method in methods for name, dt in dts}, args.repeats)
+        dtypes = ("float64", "float32")
+        res = bench({(method, name): controllers.configure(hbase, method) for method in methods for name in dtypes}, args.repeats)
         for i, method in enumerate(methods):
             suffix = ("" if i == 0 else f"_{method}") + hs
-            for name, dt in dts:
-                r = res[(method, name, dt)]
+            for name in dtypes:
+                r = res[(method, name)]
                 share = r["qp_ms"] / r["step_ms"]
-                print(f"{method:15s} {h or base.controller.horizon:3d} {name:8s} {r['step_ms']:10.3f}ms {r['step_p99_ms']:8.3f}ms "
+                print(f"{method:15s} {hbase.controller.horizon:3d} {name:8s} {r['step_ms']:10.3f}ms {r['step_p99_ms']:8.3f}ms "
                       f"{r['assemble_ms']:8.3f}ms {r['qp_ms']:8.3f}ms {100 * share:8.1f}%  ({r['n']}, {r['m']})", flush=True)
                 out.update({
                     f"median_step_ms_{name}{suffix}": round(r["step_ms"], 4),
