@@ -60,3 +60,35 @@ HEAVY_FILES = ("test_sweep.py", "test_goal_guidance.py", "test_distributed.py", 
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(HEAVY_FILES)}
     items.sort(key=lambda item: rank.get(os.path.basename(str(item.fspath)), len(HEAVY_FILES)))  # stable: order within a file kept
+
+
+# Where the suite's time goes: COVG_TEST_COMPILE_LOG=path appends one JSON line per test (its
+# node id, wall seconds, and the seconds and count of XLA backend compiles, jaxpr tracing and
+# lowering it triggered; each xdist worker appends its own lines). Read it with
+# `python -c "import json; ..."` or experiments/test_compile_report.py.
+_compile_log = os.environ.get("COVG_TEST_COMPILE_LOG")
+if _compile_log:
+    import json as _json
+    import time as _time
+
+    from jax import monitoring as _monitoring
+
+    _acc = {}
+
+    def _on_duration(event, duration, **_kw):
+        if event.startswith("/jax/core/compile/"):
+            name = event.rsplit("/", 1)[-1]
+            _acc[name] = _acc.get(name, 0.0) + duration
+            _acc[name + "_n"] = _acc.get(name + "_n", 0) + 1
+
+    _monitoring.register_event_duration_secs_listener(_on_duration)
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        _acc.clear()
+        t0 = _time.perf_counter()
+        yield
+        row = {"test": item.nodeid, "wall_s": round(_time.perf_counter() - t0, 3),
+               **{k: (round(v, 3) if isinstance(v, float) else v) for k, v in _acc.items()}}
+        with open(_compile_log, "a") as f:
+            f.write(_json.dumps(row) + "\n")

@@ -29,13 +29,35 @@ def test_chunking_and_seed_determinism(method):
     params = ctl.init_params(cfg)
     scenes = sweep.make_scenes(cfg, 7, 3, fixed=False)
     keys = jax.random.split(jax.random.PRNGKey(1), 7)
-    a = sim.run_batch(cfg, params, scenes, keys)
+    fe = sweep.FigureEpisodes(first=2, worst=3)
+    a = sim.run_batch(cfg, params, scenes, keys, on_chunk=fe)
     b = sim.run_batch(replace(cfg, **{"sim.chunk_size": 7}), params, scenes, keys)
     for f in ("rmse_px", "min_clearance_m", "path_length_m", "steps"):
         np.testing.assert_allclose(np.asarray(getattr(a, f), float), np.asarray(getattr(b, f), float), rtol=1e-5, atol=1e-6)
     again = sim.run_batch(cfg, params, sweep.make_scenes(cfg, 7, 3, fixed=False), keys)
     np.testing.assert_array_equal(np.asarray(a.rmse_px), np.asarray(again.rmse_px))
     assert np.any(np.asarray(a.path_length_m) > 0)  # the episodes moved
+    _check_figure_episodes(cfg, params, scenes, keys, a, fe)
+
+
+def _check_figure_episodes(cfg, params, scenes, keys, m, fe):
+    """Sweep figures draw the episodes of the sweep's own program (sweep.FigureEpisodes through
+    sim.run_batch's on_chunk): the first scenes and the worst over every chunk (here 7 scenes in
+    chunks of 3), each the very episode whose metrics are reported, and sim.rollout's episode."""
+    from covg_jax.sim import scoring
+
+    worst = scoring.worst_indices(m, 3)
+    assert set(fe.trajectories) == {0, 1} | set(worst.tolist())
+    for i, tr in fe.trajectories.items():
+        X = np.asarray(tr.states)
+        np.testing.assert_array_equal(X[0], np.asarray(scenes.start_state[i]))
+        n = int(np.sum(tr.active))
+        assert n == int(m.steps[i])
+        np.testing.assert_allclose(np.sum(np.linalg.norm(np.diff(X[: n + 1, :2], axis=0), axis=1)), m.path_length_m[i], rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(tr.clearance)[: n + 1].min(), m.min_clearance_m[i], rtol=1e-5, atol=1e-6)
+    i = int(worst[0])
+    traj, _ = sim.rollout(cfg, params, jax.tree_util.tree_map(lambda a: a[i], scenes), keys[i])
+    np.testing.assert_allclose(fe.stacked([i]).states[0], np.asarray(traj.states), rtol=1e-5, atol=1e-5)
 
 
 def test_events_freeze_a_finished_episode():

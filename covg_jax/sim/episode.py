@@ -590,8 +590,23 @@ def _compiled(fn, args, cost: dict, key: str | None = None, piece: str = ""):
     return c
 
 
+def _chunk_trajectories(head, outs_list, steps: int, rows, host) -> Trajectory:
+    """The :class:`Trajectory` (host arrays, leading axis ``len(rows)``) of the chunk-local scenes
+    ``rows`` from a chunk's head and segment outputs: what :func:`rollout` returns for them, taken
+    from the batch program's own outputs (skipped segments hold the frozen last step)."""
+    rows = np.asarray(rows, int)
+    pick = lambda a: np.asarray(host(a))[rows]  # noqa: E731
+    x0, s0, v0, c0, P0 = (pick(a) for a in head)
+    outs = [jax.tree_util.tree_map(pick, o) for o in outs_list]
+    xs, ss, vis, us, clr, active, info, Ps, u_applied = jax.tree_util.tree_map(
+        lambda *a: np.concatenate(a, axis=1)[:, :steps], *outs)
+    cat = lambda a0, a: np.concatenate([a0[:, None], a], axis=1)  # noqa: E731
+    return Trajectory(states=cat(x0, xs), s=cat(s0, ss), visible=cat(v0, vis), u=us, clearance=cat(c0, clr), active=active,
+                      info=info, target=cat(P0, Ps), u_applied=u_applied)
+
+
 def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None = None, mesh=None, progress=None, timings=None,
-              faults=None):
+              faults=None, on_chunk=None):
     """Metrics for every scene, in chunks of ``sim.chunk_size`` (rounded up to a multiple of the
     device count), each chunk vmapped (or ``lax.map``-ped) and sharded, its episode scan run in time
     segments of ``sim.segment_s`` (:func:`make_batch_fn`). A chunk stops once every episode in it
@@ -608,7 +623,12 @@ def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None
 
     ``faults``: one ``faults.FaultParams`` per scene (leading axis N), or None for the ``faults``
     section of ``cfg`` (realised per scene from ``keys``, as :func:`rollout` does; none by
-    default). The compiled program does not depend on the fault magnitudes."""
+    default). The compiled program does not depend on the fault magnitudes.
+
+    ``on_chunk(start, metrics, trajectories)``, if given, is called after each chunk with the index
+    of its first scene, its metrics (host arrays, the chunk's real scenes only) and a function
+    ``trajectories(rows)`` that returns the :class:`Trajectory` of the chunk-local scenes ``rows``
+    (host arrays): the episodes a sweep draws come from this very run, with no second program."""
     import time
 
     from covg_jax.sim import faults as flt
@@ -663,6 +683,8 @@ def run_batch(cfg: Config, params, scenes: Scene, keys: Array, steps: int | None
             m_args = (sc_f, head, carry, outs)
             out = _compiled(fns.metrics, m_args, cost, fns.key, "metrics")(*m_args)
             parts.append(jax.tree_util.tree_map(lambda a: host(a)[: stop - start], out))
+            if on_chunk is not None:
+                on_chunk(start, parts[-1], functools.partial(_chunk_trajectories, head, outs, steps, host=host))
         except dist.DistributedError:
             raise
         except Exception as e:  # noqa: BLE001 - a collective that failed because a process died

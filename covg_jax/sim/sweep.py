@@ -171,6 +171,40 @@ def resolve_params(cfg: Config, params, dtype=jnp.float32):
     return ctl.init_params(cfg, dtype), "untrained defaults"
 
 
+class FigureEpisodes:
+    """The episodes a sweep draws, kept from the sweep's own run (``sim.run_batch``'s ``on_chunk``):
+    the first ``first`` scenes (trajectories.png) and the ``worst`` worst ones (worst_episodes.png,
+    ``scoring.worst_indices``' order). The worst are chosen chunk by chunk: the global worst k are
+    among the union of each chunk's worst k (one total order, ties by scene index), so only the
+    current k candidates are held, never every trajectory."""
+
+    def __init__(self, first: int, worst: int):
+        self.first, self.worst = int(first), int(worst)
+        self.trajectories: dict = {}  # scene index -> Trajectory (host arrays)
+        self._candidates: list = []  # (severity, -final error, scene index) of the worst so far
+
+    def __call__(self, start: int, metrics, trajectories) -> None:
+        from covg_jax.sim import scoring
+
+        n = int(np.asarray(metrics.valid).shape[0])
+        worst = scoring.worst_indices(metrics, self.worst) if self.worst > 0 else np.zeros(0, int)
+        sev = np.array([scoring.SEVERITY[r] for r in scoring.reason_names(np.asarray(metrics.reason)[worst])], float)
+        err = np.asarray(metrics.final_error_px, float)[worst]
+        err = np.where(np.isfinite(err), err, 1e9)
+        self._candidates = sorted(self._candidates + [(sv, -e, start + int(i)) for sv, e, i in zip(sev, err, worst)])[: self.worst]
+        keep = {c[2] for c in self._candidates} | set(range(min(self.first, n + start)))
+        rows = np.array(sorted(i - start for i in keep if start <= i < start + n), int)
+        if len(rows):
+            tr = trajectories(rows)
+            for j, r in enumerate(rows):
+                self.trajectories[start + int(r)] = jax.tree_util.tree_map(lambda a: a[j], tr)
+        self.trajectories = {i: t for i, t in self.trajectories.items() if i in keep}
+
+    def stacked(self, indices):
+        """The trajectories of ``indices`` stacked (leading axis ``len(indices)``)."""
+        return jax.tree_util.tree_map(lambda *a: np.stack(a), *[self.trajectories[int(i)] for i in indices])
+
+
 def run_sweep(
     cfg: Config,
     scenes: int,
@@ -224,8 +258,9 @@ def run_sweep(
                             refresh=False)
             bar.update(done - bar.n)
 
+    figure_episodes = FigureEpisodes(min(plot_episodes, scenes) if out_dir is not None else 0, worst if out_dir is not None else 0)
     try:
-        metrics = sim.run_batch(cfg, params, sc, keys, mesh=mesh, progress=tick, timings=timings)
+        metrics = sim.run_batch(cfg, params, sc, keys, mesh=mesh, progress=tick, timings=timings, on_chunk=figure_episodes)
     finally:
         if bar is not None:
             bar.close()
@@ -255,9 +290,9 @@ def run_sweep(
 
         idx = scoring.worst_indices(metrics, worst)
         both = np.concatenate([np.arange(k), idx]).astype(int)  # one batch of re-rolled episodes for both figures
-        if len(both):
+        if len(both):  # the episodes of this run (FigureEpisodes), not re-rolled by a second program
             sub_all = jax.tree_util.tree_map(lambda a: a[both], sc)
-            trajs_all, _ = jax.vmap(lambda s, kk: sim.rollout(cfg, params, s, kk))(sub_all, keys[both])
+            trajs_all = figure_episodes.stacked(both)
             part = lambda tree, a, b: jax.tree_util.tree_map(lambda x: x[a:b], tree)  # noqa: E731
             if k > 0:
                 plots.sweep_figures(cfg, part(sub_all, 0, k), part(trajs_all, 0, k), metrics, partial, shared_obstacles=fixed)
