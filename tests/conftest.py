@@ -42,7 +42,8 @@ try:
         every compiled program alive (hundreds of MPC/QP executables), and a full run crashed once
         inside an XLA compile late in the suite."""
         yield
-        jax.clear_caches()
+        if os.environ.get("COVG_TEST_CLEAR_CACHES", "1") != "0":
+            jax.clear_caches()
 except ImportError:
     pass
 
@@ -80,6 +81,9 @@ if _compile_log:
             name = event.rsplit("/", 1)[-1]
             _acc[name] = _acc.get(name, 0.0) + duration
             _acc[name + "_n"] = _acc.get(name + "_n", 0) + 1
+            if name == "backend_compile_duration" and duration < 0.2:  # eager ops, tiny jits: under the disk cache's threshold
+                _acc["small_compile_s"] = _acc.get("small_compile_s", 0.0) + duration
+                _acc["small_compile_n"] = _acc.get("small_compile_n", 0) + 1
 
     _monitoring.register_event_duration_secs_listener(_on_duration)
 

@@ -123,9 +123,15 @@ def _starts(n=24):
     return np.stack(out)
 
 
+# the closed loop of the two behaviour tests below: one program (steps, beams, batch of 24 scenes)
+# for both, the wall episode run in a batch padded to the 24 scenes
+LOOP = replace(CFG, **{"sim.end_on_success": False, "sim.steps": 500, "lidar.num_beams": 91})
+LOOP_SCENES = 24
+
+
 def test_converges_from_all_around_an_obstacle_free_goal():
-    cfg = replace(CFG, **{"sim.end_on_success": False, "sim.steps": 500, "lidar.num_beams": 91})
-    starts = _starts(24)
+    cfg = LOOP
+    starts = _starts(LOOP_SCENES)
 
     def scene_at(x0):
         return EMPTY.replace(start_state=point_gimbal(cfg, jnp.asarray(x0, jnp.float32), EMPTY.target_points))
@@ -151,11 +157,14 @@ def test_leaves_a_wall_it_stopped_at_without_spinning():
                        polygon_mask=EMPTY.polygon_mask.at[0].set(True))
     heading = float(np.arctan2(-back[1], -back[0]))
     sc = sc.replace(start_state=point_gimbal(CFG, jnp.asarray([*start_xy, heading, 0.0, 0.0], jnp.float32), sc.target_points))
-    cfg = replace(CFG, **{"sim.steps": 200, "lidar.num_beams": 91})
-    traj, m = sim.rollout(cfg, ctl.init_params(cfg), sc, jax.random.PRNGKey(0))
-    X = np.asarray(traj.states)
-    U = np.asarray(traj.u_applied)
-    assert not bool(m.collision)
+    cfg = LOOP  # 500 steps, not ended on success; the checks read the first 10 s
+    kept = sweep.FigureEpisodes(first=1, worst=0)
+    batch = sim.pad_to(jax.tree_util.tree_map(lambda a: a[None], sc), LOOP_SCENES)
+    m = sim.run_batch(cfg, ctl.init_params(cfg), batch, jax.random.split(jax.random.PRNGKey(0), LOOP_SCENES), on_chunk=kept)
+    n = int(round(10.0 / cfg.sim.dt))
+    X = np.asarray(kept.trajectories[0].states)[: n + 1]
+    U = np.asarray(kept.trajectories[0].u_applied)[:n]
+    assert not bool(m.collision[0])
     moved = np.linalg.norm(X[:, :2] - X[0, :2], axis=1)
     t_leave = np.argmax(moved > 0.5) * cfg.sim.dt
     assert moved.max() > 0.5 and t_leave <= 5.0, t_leave
