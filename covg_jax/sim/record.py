@@ -10,13 +10,15 @@ from covg_jax.bag import write_episode_bag
 from covg_jax.sim import episode as sim
 
 
-def record_episodes(root: str | Path, cfg, scenes, keys, params, names=None) -> list[Path]:
-    """Roll out each scene (``sim.rollout``) and write it as ``root/<name>`` (default
-    ``episode_000``, ...); returns the bag paths."""
+def record_episodes(root: str | Path, cfg, scenes, keys, params, names=None, trajs=None) -> list[Path]:
+    """Write each scene's episode as ``root/<name>`` (default ``episode_000``, ...); returns the
+    bag paths. ``trajs``: the episodes' trajectories (stacked, e.g. a sweep's own through
+    ``sim.run_batch``'s ``on_chunk``); None rolls each scene out (``sim.rollout``)."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     n = int(keys.shape[0])
-    trajs, _ = jax.vmap(lambda s, k: sim.rollout(cfg, params, s, k))(scenes, keys)
+    if trajs is None:
+        trajs, _ = jax.vmap(lambda s, k: sim.rollout(cfg, params, s, k))(scenes, keys)
     obs = jax.vmap(lambda s, k, tr: sim.episode_observations(cfg, s, k, tr))(scenes, keys, trajs)
     out = []
     for i in range(n):

@@ -258,7 +258,9 @@ def run_sweep(
                             refresh=False)
             bar.update(done - bar.n)
 
-    figure_episodes = FigureEpisodes(min(plot_episodes, scenes) if out_dir is not None else 0, worst if out_dir is not None else 0)
+    # the episodes the figures draw and the bags record, kept from this run (no second program)
+    figure_episodes = FigureEpisodes(min(max(plot_episodes, bag_episodes), scenes) if out_dir is not None else 0,
+                                     worst if out_dir is not None else 0)
     try:
         metrics = sim.run_batch(cfg, params, sc, keys, mesh=mesh, progress=tick, timings=timings, on_chunk=figure_episodes)
     finally:
@@ -303,7 +305,8 @@ def run_sweep(
             from covg_jax.sim import record
 
             nb = min(bag_episodes, scenes)
-            record.record_episodes(partial / "bags", cfg, jax.tree_util.tree_map(lambda a: a[:nb], sc), keys[:nb], params)
+            record.record_episodes(partial / "bags", cfg, jax.tree_util.tree_map(lambda a: a[:nb], sc), keys[:nb], params,
+                                   trajs=figure_episodes.stacked(range(nb)))
             summary["bag_episodes"] = nb
         summary["wall_s"] = time.perf_counter() - t_start
         (partial / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
