@@ -66,7 +66,7 @@ def pytest_collection_modifyitems(session, config, items):
 # Where the suite's time goes: COVG_TEST_COMPILE_LOG=path appends one JSON line per test (its
 # node id, wall seconds, and the seconds and count of XLA backend compiles, jaxpr tracing and
 # lowering it triggered; each xdist worker appends its own lines). Read it with
-# `python -c "import json; ..."` or experiments/test_compile_report.py.
+# experiments/test_compile_report.py (per file, the slowest tests, the totals).
 _compile_log = os.environ.get("COVG_TEST_COMPILE_LOG")
 if _compile_log:
     import json as _json
