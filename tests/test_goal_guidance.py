@@ -213,11 +213,17 @@ def test_noise_margin_grows_r_f_by_the_lidar_noise_only_in_the_default_controlle
     assert ctl.planning_radii(CFG)[0] == CFG.robot.safety_radius  # noise-free paper_sim lidar: no margin
     # and the step's clearances are taken with it
     sc = scene_from_config(hw, jnp.float64)
-    obs, _ = sim.sense(hw, sc, sc.start_state, jnp.zeros((), jnp.float64), jax.random.PRNGKey(0))
-    params = ctl.init_params(hw, jnp.float64)
-    st = ctl.init_state(hw, params, obs, jnp.float64)
-    pre = jax.jit(lambda o: ctl.prepare(hw, params, st, o, sc.s_star, sc.Z_star))(obs)
-    ref = lidar.clearances(lidar.sanitize_scan(obs.lidar, hw.lidar.max_range), *ctl.planning_radii(hw), hw.lidar.max_range)
+
+    @jax.jit  # one program (sensing, the controller state and the reference op by op: ~190 compiles)
+    def prepared_and_reference(sc):
+        obs, _ = sim.sense(hw, sc, sc.start_state, jnp.zeros((), jnp.float64), jax.random.PRNGKey(0))
+        params = ctl.init_params(hw, jnp.float64)
+        st = ctl.init_state(hw, params, obs, jnp.float64)
+        pre = ctl.prepare(hw, params, st, obs, sc.s_star, sc.Z_star)
+        ref = lidar.clearances(lidar.sanitize_scan(obs.lidar, hw.lidar.max_range), *ctl.planning_radii(hw), hw.lidar.max_range)
+        return pre, ref
+
+    pre, ref = prepared_and_reference(sc)
     assert float(pre.clearance.d_min) == pytest.approx(float(ref.d_min), abs=1e-9)
     assert float(pre.clearance.m_c) == pytest.approx(float(ref.m_c), abs=1e-9)
 
@@ -233,7 +239,7 @@ def test_guidance_gradients_are_finite_beside_and_at_the_goal():
     def total(p):
         return jnp.sum(guidance.free_distances(pts, hit, p, dirs, 0.4, 3.0))
 
-    g = jax.grad(total)(jnp.zeros(2))
+    g = jax.jit(jax.grad(total))(jnp.zeros(2))
     assert bool(jnp.all(jnp.isfinite(g)))
     cfg = CFG.controller.guidance
 
@@ -243,8 +249,9 @@ def test_guidance_gradients_are_finite_beside_and_at_the_goal():
         return o.v_ref + o.theta_ref + o.goal_distance
 
     pose = jnp.asarray([0.2, -0.1, 0.3])
+    grad_out = jax.jit(jax.grad(out, argnums=(0, 1)))
     for g_xy in (jnp.asarray([1.5, 0.5]), pose[:2]):  # away from the goal and exactly on it
-        grads = jax.grad(out, argnums=(0, 1))(pose, g_xy)
+        grads = grad_out(pose, g_xy)
         assert all(bool(jnp.all(jnp.isfinite(a))) for a in grads)
 
 

@@ -1,5 +1,7 @@
 """VICG (eq. 26-36): symmetry, steering direction, continuity."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,10 +15,18 @@ RF = 0.45
 DB = np.deg2rad(1.0)
 
 
+@functools.partial(jax.jit, static_argnums=(5,))
+def _step(pts, m, theta, theta_t, dfilt, dt):
+    # one compiled program per point count (hypothesis draws many): op by op, every primitive of
+    # the step compiled once per shape cost ~1 s per shape
+    return vicg.vicg_step(pts, m, theta, theta_t, dfilt, dt, RF, DB, CFG)
+
+
 def run(points, mask=None, theta=0.0, theta_t=0.0, dfilt=0.0, dt=0.05):
     pts = jnp.asarray(points, jnp.float64).reshape(-1, 2)
     m = jnp.ones(pts.shape[0], bool) if mask is None else jnp.asarray(mask)
-    return vicg.vicg_step(pts, m, jnp.asarray(theta), jnp.asarray(theta_t), jnp.asarray(dfilt), dt, RF, DB, CFG)
+    f64 = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
+    return _step(pts, m, f64(theta), f64(theta_t), f64(dfilt), dt)
 
 
 def test_transition_functions():
