@@ -15,10 +15,20 @@ import, as the moved modules themselves, with a DeprecationWarning.
 import importlib
 import importlib.abc
 import importlib.util
+import os
 import sys
 import warnings
 
 __version__ = "0.1.0"
+
+# JAX's CPU LAPACK kernels (eigh: the critic's matrix exponential, eq. 46) run on scipy's OpenBLAS.
+# With OpenBLAS's own thread pool (> 1 thread), LAPACK calls that XLA runs concurrently, or that
+# overlap NumPy's BLAS, can corrupt OpenBLAS's buffers and return wrong numbers (jax-ml/jax#38056,
+# #39292, open for jax 0.10.2): seen here as a batch of NaN QP Hessians in one two-worker test run
+# and a spurious "did not converge" in another. One OpenBLAS thread unless the user chose a count;
+# it takes effect only when NumPy is not loaded yet (the `covg` command, the tests), so a program
+# that imports NumPy first should set OPENBLAS_NUM_THREADS=1 itself (docs/conventions.md).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 #: flat module name of before the layout -> its module now
 MOVED = {

@@ -1,7 +1,10 @@
 """Shared test setup: float64 everywhere (tests check identities to 1e-9)."""
 import os
 
-import jax
+# one OpenBLAS thread before NumPy loads (covg_jax/__init__.py says why: jax-ml/jax#38056)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
