@@ -24,6 +24,7 @@ DT = jnp.float64
 LIM = kin.Limits.from_config(CFG.robot, DT)
 
 
+@jax.jit  # one program for every test's context (op by op it was ~150 small compiles per test)
 def _random_context(key, scene):
     return qp_problems.random_context(CFG, key, scene, DT)
 
@@ -91,8 +92,11 @@ def test_gradient_through_qp_matches_finite_differences():
         return info.plan[0, 0] + 0.5 * info.plan[0, 1] + 0.2 * info.plan[1, 2] + jnp.sum(info.plan[-1] ** 2)
 
     w0, L0 = params.rbf.weights, cs.critic.L_safe
-    gw, gL = jax.jit(jax.grad(first_input, argnums=(0, 1)))(w0, L0)
-    f = jax.jit(first_input)
+    # one program for the gradient and the differences' values (a second one for the plain
+    # forward pass compiled the whole step again)
+    value_and_grad = jax.jit(jax.value_and_grad(first_input, argnums=(0, 1)))
+    _, (gw, gL) = value_and_grad(w0, L0)
+    f = lambda w, L: value_and_grad(w, L)[0]  # noqa: E731
     rng = np.random.default_rng(0)
     for _ in range(3):
         dw = jnp.asarray(rng.normal(size=w0.shape))
@@ -133,7 +137,7 @@ def test_interaction_variants_run(variant):
 
 
 def test_bad_observations_fall_back_to_safe_inputs():
-    scene = jax.tree_util.tree_map(lambda a: a[0], sample_scenes(jax.random.PRNGKey(5), CFG, 2, DT))
+    scene = jax.tree_util.tree_map(lambda a: a[0], sample_scenes(jax.random.PRNGKey(5), CFG, 8, DT))  # 8: the sampler program of the test above
     params, cs, obs = _random_context(jax.random.PRNGKey(6), scene)
     step = jax.jit(lambda c, o: ctl.step(CFG, params, c, o, scene.s_star, scene.Z_star))
     # NaN odometry: fallback, finite input within bounds
