@@ -45,8 +45,7 @@ try:
         every compiled program alive (hundreds of MPC/QP executables), and a full run crashed once
         inside an XLA compile late in the suite."""
         yield
-        if os.environ.get("COVG_TEST_CLEAR_CACHES", "1") != "0":
-            jax.clear_caches()
+        jax.clear_caches()
 except ImportError:
     pass
 
@@ -84,7 +83,7 @@ if _compile_log:
             name = event.rsplit("/", 1)[-1]
             _acc[name] = _acc.get(name, 0.0) + duration
             _acc[name + "_n"] = _acc.get(name + "_n", 0) + 1
-            if name == "backend_compile_duration" and duration < 0.2:  # eager ops, tiny jits: under the disk cache's threshold
+            if name == "backend_compile_duration" and duration < _cache.min_compile_s():  # eager ops, tiny jits: not cached on disk
                 _acc["small_compile_s"] = _acc.get("small_compile_s", 0.0) + duration
                 _acc["small_compile_n"] = _acc.get("small_compile_n", 0) + 1
 

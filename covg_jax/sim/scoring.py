@@ -91,18 +91,22 @@ def score_summary(metrics, solvable, oracle_length_m) -> dict:
     return out
 
 
+def badness(metrics) -> tuple[np.ndarray, np.ndarray]:
+    """``(severity, -final error)`` per episode: the sort keys of :func:`worst_indices` (smaller is
+    worse; a non-finite error counts as 1e9 px)."""
+    sev = np.array([SEVERITY[r] for r in reason_names(metrics.reason)], float)
+    err = np.asarray(metrics.final_error_px, float)
+    return sev, -np.where(np.isfinite(err), err, 1e9)
+
+
 def worst_indices(metrics, k: int = 8) -> np.ndarray:
     """Indices of the ``k`` worst valid episodes: failures first (most severe reason first), then the
     highest final error."""
-    valid = np.asarray(metrics.valid, bool)
-    names = reason_names(metrics.reason)
-    sev = np.array([SEVERITY[r] for r in names], float)
-    err = np.asarray(metrics.final_error_px, float)
-    err = np.where(np.isfinite(err), err, 1e9)
-    idx = np.flatnonzero(valid)
-    order = np.lexsort((-err[idx], sev[idx]))  # primary: severity, secondary: -error
+    sev, neg_err = badness(metrics)
+    idx = np.flatnonzero(np.asarray(metrics.valid, bool))
+    order = np.lexsort((neg_err[idx], sev[idx]))  # primary: severity, secondary: -error
     return idx[order[: min(k, len(idx))]]
 
 
 __all__ = ["REASONS", "SEVERITY", "reason_names", "reason_rates", "spl", "oracle_references", "score_summary",
-           "worst_indices"]
+           "badness", "worst_indices"]

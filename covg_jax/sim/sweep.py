@@ -188,10 +188,8 @@ class FigureEpisodes:
 
         n = int(np.asarray(metrics.valid).shape[0])
         worst = scoring.worst_indices(metrics, self.worst) if self.worst > 0 else np.zeros(0, int)
-        sev = np.array([scoring.SEVERITY[r] for r in scoring.reason_names(np.asarray(metrics.reason)[worst])], float)
-        err = np.asarray(metrics.final_error_px, float)[worst]
-        err = np.where(np.isfinite(err), err, 1e9)
-        self._candidates = sorted(self._candidates + [(sv, -e, start + int(i)) for sv, e, i in zip(sev, err, worst)])[: self.worst]
+        sev, neg_err = scoring.badness(metrics)
+        self._candidates = sorted(self._candidates + [(sev[i], neg_err[i], start + int(i)) for i in worst])[: self.worst]
         keep = {c[2] for c in self._candidates} | set(range(min(self.first, n + start)))
         rows = np.array(sorted(i - start for i in keep if start <= i < start + n), int)
         if len(rows):
@@ -291,8 +289,8 @@ def run_sweep(
         from covg_jax.sim import plots
 
         idx = scoring.worst_indices(metrics, worst)
-        both = np.concatenate([np.arange(k), idx]).astype(int)  # one batch of re-rolled episodes for both figures
-        if len(both):  # the episodes of this run (FigureEpisodes), not re-rolled by a second program
+        both = np.concatenate([np.arange(k), idx]).astype(int)  # the episodes of both figures, kept from this run
+        if len(both):
             sub_all = jax.tree_util.tree_map(lambda a: a[both], sc)
             trajs_all = figure_episodes.stacked(both)
             part = lambda tree, a, b: jax.tree_util.tree_map(lambda x: x[a:b], tree)  # noqa: E731
