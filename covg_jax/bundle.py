@@ -10,7 +10,7 @@ A bundle is a folder (format version :data:`FORMAT_VERSION`):
 * ``params.npz``: the learnable parameters (eq. 44 RBF map, eq. 46 critic logs ``L = logm(P)``) as
   plain float64 arrays (``numpy.savez``; read with ``allow_pickle=False``), named
   ``rbf.centres, rbf.log_widths, rbf.weights, rbf.bias, critic.L_risk, critic.L_safe`` and the
-  context map (D10) ``ctx.centres, ctx.log_widths, ctx.weights, ctx.bias``;
+  context map (D10-D11) ``ctx.centres, ctx.log_widths, ctx.weights, ctx.bias, ctx.linear``;
 * ``manifest.json``: format version, library and jax versions, the full config, each array's shape
   and dtype, a SHA-256 content hash of the arrays, the source checkpoint, and the serialized
   function's file, dtype, hash and flat signature;
@@ -42,9 +42,11 @@ from covg_jax.model import lidar as lidar_mod
 from covg_jax.config import Config, config_from_dict, config_to_dict, replace
 from covg_jax.fsutil import atomic_folder
 
-FORMAT_VERSION = 2  # 2: the context map's arrays ctx.* (docs/controller.md D10); 1 had rbf.* and critic.* only
+FORMAT_VERSION = 3  # 3: the context map's 8th feature (m_motion) and affine part ctx.linear (D11);
+# 2: the context map's arrays ctx.* (docs/controller.md D10); 1 had rbf.* and critic.* only
 PARAM_NAMES = ("rbf.centres", "rbf.log_widths", "rbf.weights", "rbf.bias", "critic.L_risk", "critic.L_safe",
-               "ctx.centres", "ctx.log_widths", "ctx.weights", "ctx.bias")
+               "ctx.centres", "ctx.log_widths", "ctx.weights", "ctx.bias", "ctx.linear")
+_NAMES_OF_VERSION = {1: PARAM_NAMES[:6], 2: PARAM_NAMES[:10]}  # the arrays (in hash order) of the older formats
 _GROUPS = {"rbf": ("rbf", adp.RBFParams), "critic": ("critic", adp.CriticParams), "ctx": ("context", context.ContextParams)}
 CHECKPOINTS_DIR = Path(__file__).resolve().parent.parent / "checkpoints"
 
@@ -211,8 +213,9 @@ def read_manifest(path: str | Path) -> dict:
         raise BundleError(f"{mp}: manifest must be a JSON object")
     v = man.get("format_version")
     if v != FORMAT_VERSION or type(v) is not int:  # true == 1 and 1.0 == 1 in Python, not format versions
-        hint = (" (a version-1 bundle predates the context map: re-export it, `covg export CHECKPOINT`, or "
-                "upgrade it with `python -m covg_jax.bundle upgrade BUNDLE`)") if v == 1 and type(v) is int else ""
+        what = {1: "predates the context map", 2: "predates the context map's motion feature"}
+        hint = (f" (a version-{v} bundle {what[v]}: re-export it, `covg export CHECKPOINT`, or "
+                "upgrade it with `python -m covg_jax.bundle upgrade BUNDLE`)") if type(v) is int and v in what else ""
         raise BundleError(f"{path}: format_version {v!r} is not supported (this library reads format version {FORMAT_VERSION}){hint}")
     for k in ("config", "arrays", "content_sha256"):
         if k not in man:
@@ -403,27 +406,41 @@ def default_params(cfg: Config, dtype=jnp.float32, directory: str | Path | None 
 
 
 def upgrade_bundle(path: str | Path, dtype: str | tuple | None = None) -> Path:
-    """Rewrite a format-version-1 bundle (no context map) as the current version in place: its
-    arrays verified against its v1 content hash, the neutral context map added (zero weights and
-    bias: the controller it was trained for, unchanged), the step functions re-serialized."""
+    """Rewrite a format-version-1 or -2 bundle as the current version in place: its arrays verified
+    against its old content hash, then what the newer formats add, each neutral so that the
+    controller it was trained for is unchanged: a version-1 bundle gets the neutral context map; a
+    version-2 map gets the 8th centre coordinate (``context.halton_column``: the centres the
+    8-feature neutral map has) and a zero affine part ``ctx.linear`` (D11). The step functions are
+    re-serialized."""
     path = Path(path)
+    jax.config.update("jax_enable_x64", True)  # the arrays are float64: without it they were rounded to float32
     man = json.loads((path / "manifest.json").read_text())
-    if man.get("format_version") != 1:
-        raise BundleError(f"{path}: format_version {man.get('format_version')!r}: only version-1 bundles are upgraded")
+    v = man.get("format_version")
+    if type(v) is not int or v not in _NAMES_OF_VERSION:
+        raise BundleError(f"{path}: format_version {v!r}: only version-1 and -2 bundles are upgraded")
     with np.load(path / "params.npz", allow_pickle=False) as z:
         arrays = {k: np.asarray(z[k]) for k in z.files}
     h = hashlib.sha256()
-    for n in PARAM_NAMES[:6]:  # the version-1 arrays, in their order
+    for n in _NAMES_OF_VERSION[v]:  # the old format's arrays, in their order
         a = np.ascontiguousarray(arrays[n])
         h.update(n.encode()), h.update(str(a.dtype).encode()), h.update(repr(tuple(a.shape)).encode()), h.update(a.tobytes())
     if h.hexdigest() != man["content_sha256"]:
-        raise BundleError(f"{path}: content hash mismatch: the version-1 arrays are not the ones the manifest names")
+        raise BundleError(f"{path}: content hash mismatch: the version-{v} arrays are not the ones the manifest names")
     cfg = config_from_dict(man["config"])
     neutral = param_arrays(ctl.init_params(cfg, jnp.float64))
-    arrays.update({n: neutral[n] for n in PARAM_NAMES if n.startswith("ctx.")})
+    if v == 1:
+        arrays.update({n: neutral[n] for n in PARAM_NAMES if n.startswith("ctx.")})
+    else:
+        c = arrays["ctx.centres"]
+        j = c.shape[1]
+        arrays["ctx.centres"] = np.concatenate([c, context.halton_column(c.shape[0], j)[:, None]], axis=1)
+        arrays["ctx.linear"] = neutral["ctx.linear"]
     params = params_from_arrays(arrays, jnp.float64)
     dtypes = dtype or tuple(man.get("functions", {})) or man.get("dtype", "float64")
-    return write_bundle(path, cfg, params, dtypes, with_function=bool(man.get("functions")), source={**man.get("source", {}), "upgraded_from_format": 1})
+    src = dict(man.get("source", {}))
+    before = src.get("upgraded_from_format", [])
+    src["upgraded_from_format"] = (before if isinstance(before, list) else [before]) + [v]
+    return write_bundle(path, cfg, params, dtypes, with_function=bool(man.get("functions")), source=src)
 
 
 if __name__ == "__main__":  # python -m covg_jax.bundle upgrade BUNDLE [BUNDLE ...]

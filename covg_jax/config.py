@@ -316,10 +316,12 @@ class ContextConfig:
     ``ctx.*`` arrays) at zero give the hand-tuned controller exactly."""
 
     enabled: bool = True  # False: every schedule neutral whatever the parameters
-    num_centres: int = _f(32, ge=1)  # RBF centres on a Halton set over the 7 context features
+    num_centres: int = _f(32, ge=1)  # RBF centres on a Halton set over the 8 context features
     width: float = _f(0.5, gt=0.0)  # initial RBF width
     goal_scale: float = _f(1.0, gt=0.0)  # m: m_goal = exp(-|g - p| / goal_scale)
     error_scale_px: float = _f(50.0, gt=0.0)  # px: m_err = exp(-rms error / error_scale_px)
+    motion_scale: float = _f(0.1, gt=0.0)  # m_motion = exp(-r / motion_scale), r the low-passed motion residual (D11)
+    motion_tau_s: float = _f(1.0, gt=0.0)  # s: time constant of the motion residual's low-pass filter
 
 
 @dataclass(frozen=True)

@@ -23,9 +23,9 @@ from covg_jax import bundle
 from covg_jax.control import adp, context
 
 # feature pairs of the planes, and the value of every other feature there (a robot in the open,
-# camera well conditioned, the image error moderate)
-PAIRS = (("m_goal", "m_err"), ("m_obs", "m_free"), ("m_goal", "m_free"))
-TYPICAL = {"m_fov": 1.0, "m_cond": 0.6, "m_control": 0.5, "m_obs": 1.0, "m_goal": 0.3, "m_free": 1.0, "m_err": 0.5}
+# camera well conditioned, the image error moderate, the plant doing what it is told)
+PAIRS = (("m_goal", "m_err"), ("m_obs", "m_free"), ("m_goal", "m_free"), ("m_goal", "m_motion"))
+TYPICAL = {"m_fov": 1.0, "m_cond": 0.6, "m_control": 0.5, "m_obs": 1.0, "m_goal": 0.3, "m_free": 1.0, "m_err": 0.5, "m_motion": 1.0}
 
 
 def planes(ctx: context.ContextParams, n: int = 41) -> dict:

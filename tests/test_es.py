@@ -19,7 +19,7 @@ CFG = resolve_config("paper_sim")
 
 
 def test_the_neutral_context_map_is_the_hand_tuned_controller():
-    sc = context.schedule(context.outputs(context.default_params(32), jnp.full(7, 0.3)))
+    sc = context.schedule(context.outputs(context.default_params(32), jnp.full(len(context.FEATURES), 0.3)))
     assert float(sc.terminal_share) == 0.0 and float(sc.clearance) == 0.0
     assert float(sc.speed) == 1.0 and float(sc.goal_gain) == 1.0 and float(sc.heading) == 1.0
 
@@ -30,7 +30,7 @@ def test_a_constant_context_sets_each_schedule_to_the_value_asked(name, frac):
     lo, _, hi = context.RANGES[name]
     v = lo + frac * (hi - lo)
     p = context.constant({name: v}, context.default_params(16, dtype=jnp.float64))
-    sc = context.schedule(context.outputs(p, jnp.asarray(np.random.default_rng(0).random(7))))
+    sc = context.schedule(context.outputs(p, jnp.asarray(np.random.default_rng(0).random(len(context.FEATURES)))))
     np.testing.assert_allclose(float(getattr(sc, name)), v, rtol=1e-6, atol=1e-9)
     for other in context.SCHEDULES:
         if other != name:
@@ -46,19 +46,21 @@ def test_schedules_stay_in_their_ranges_for_any_logit():
         assert np.all(v >= lo - 1e-12) and np.all(v <= hi + 1e-12), n
 
 
-def test_context_features_are_in_the_unit_cube_and_name_the_goal_and_error():
+def test_context_features_are_in_the_unit_cube_and_name_the_goal_error_and_motion():
     m = jnp.asarray([0.5, 0.5, 0.5, 0.5])
-    near = context.features(m, jnp.asarray(0.0), jnp.asarray(True), jnp.asarray(1.0), jnp.asarray(0.0), 3.0)
-    far = context.features(m, jnp.asarray(10.0), jnp.asarray(True), jnp.asarray(9.0), jnp.asarray(500.0), 3.0)
-    none = context.features(m, jnp.asarray(jnp.nan), jnp.asarray(False), jnp.asarray(jnp.inf), jnp.asarray(jnp.inf), 3.0)
+    near = context.features(m, jnp.asarray(0.0), jnp.asarray(True), jnp.asarray(1.0), jnp.asarray(0.0), jnp.asarray(0.0), 3.0)
+    far = context.features(m, jnp.asarray(10.0), jnp.asarray(True), jnp.asarray(9.0), jnp.asarray(500.0), jnp.asarray(5.0), 3.0)
+    none = context.features(m, jnp.asarray(jnp.nan), jnp.asarray(False), jnp.asarray(jnp.inf), jnp.asarray(jnp.inf), jnp.asarray(jnp.nan), 3.0)
     for c in (near, far, none):
+        assert c.shape == (len(context.FEATURES),)
         assert np.all(np.asarray(c) >= 0) and np.all(np.asarray(c) <= 1)
+    assert float(near[7]) == 1.0 and float(far[7]) < 1e-4 and float(none[7]) == 0.0
     assert float(near[4]) == 1.0 and float(far[4]) < 1e-4 and float(none[4]) == 0.0
     assert float(near[6]) == 1.0 and float(far[6]) < 1e-4 and float(none[6]) == 0.0
     assert float(far[5]) == 1.0 and abs(float(near[5]) - 1 / 3) < 1e-6
 
 
-@pytest.mark.parametrize("what", ["constant", "context"])
+@pytest.mark.parametrize("what", ["constant", "context", "affine"])
 def test_theta_round_trips_and_the_critic_stays_spd(what):
     esc = es.ESConfig(what=what)
     base = ctl.init_params(CFG, jnp.float64)
@@ -69,7 +71,7 @@ def test_theta_round_trips_and_the_critic_stays_spd(what):
 
     for P in (adp.p_risk(p.critic), adp.p_safe(p.critic)):
         assert np.all(np.linalg.eigvalsh(np.asarray(P)) > 0)
-    assert es.theta_size(esc, base) == 7 + (32 * 5 if what == "context" else 0)
+    assert es.theta_size(esc, base) == 7 + {"context": 32 * 5, "affine": 8 * 5, "constant": 0}[what]
 
 
 def test_centred_ranks_shape_fitness_and_share_ties():
@@ -123,3 +125,17 @@ def test_a_bad_es_training_file_is_one_line_error(tmp_path, capsys, text, word):
     assert cli.main(["train", str(f), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and word in err[0], err
+
+
+def test_a_gated_context_acts_only_where_its_feature_senses_something():
+    """D11: ``context.gated`` sets the schedule at feature 0 and leaves it neutral at feature 1."""
+    base = context.default_params(16, dtype=jnp.float64)
+    p = context.gated({"goal_gain": 0.5}, base, "m_motion")
+    c = jnp.asarray(np.random.default_rng(3).random(len(context.FEATURES)))
+    k = context.FEATURES.index("m_motion")
+    at = lambda v: context.schedule(context.outputs(p, c.at[k].set(v)))
+    np.testing.assert_allclose(float(at(0.0).goal_gain), 0.5, rtol=1e-5)
+    assert float(at(1.0).goal_gain) == 1.0 and float(at(1.0).speed) == 1.0
+    assert 0.5 < float(at(0.5).goal_gain) < 1.0
+    with pytest.raises(ValueError, match="m_nosuch"):
+        context.gated({"goal_gain": 0.5}, base, "m_nosuch")

@@ -68,26 +68,36 @@ def test_wrong_format_version_is_refused(bundle):
         export.load_bundle(bundle)
 
 
-def test_a_version_1_bundle_is_refused_with_the_upgrade_command_and_upgrades_to_the_same_controller(bundle, tmp_path):
-    """Format 1 (before the context map, D10): refused with a hint; ``upgrade_bundle`` keeps every
-    version-1 array, adds the neutral context map and loads."""
+@pytest.mark.parametrize("version", [1, 2])
+def test_an_older_bundle_is_refused_with_the_upgrade_command_and_upgrades_to_the_same_controller(bundle, version):
+    """Format 1 (before the context map, D10) and 2 (before its motion feature and affine part,
+    D11): refused with a hint; ``upgrade_bundle`` keeps every old array, adds what the newer format
+    has (neutral: the 8-feature map's own centre column, a zero affine part) and loads to the same
+    parameters."""
     from covg_jax import bundle as bundle_mod
 
     man0, cfg0, p0 = export.load_bundle(bundle)
     man = json.loads((bundle / "manifest.json").read_text())
+    names = export.PARAM_NAMES[:6] if version == 1 else export.PARAM_NAMES[:10]
     with np.load(bundle / "params.npz") as z:
-        v1 = {k: z[k] for k in z.files if not k.startswith("ctx.")}
-    np.savez(bundle / "params.npz", **v1)
+        old = {k: z[k] for k in names}
+    if version == 2:
+        old["ctx.centres"] = old["ctx.centres"][:, :7]  # the 7-feature map
+    old["rbf.weights"] = old["rbf.weights"] + 1.0 / 3.0  # float64 values a float32 round trip would change
+    np.savez(bundle / "params.npz", **old)
     h = __import__("hashlib").sha256()
-    for n in export.PARAM_NAMES[:6]:
-        a = np.ascontiguousarray(v1[n])
+    for n in names:
+        a = np.ascontiguousarray(old[n])
         h.update(n.encode()), h.update(str(a.dtype).encode()), h.update(repr(tuple(a.shape)).encode()), h.update(a.tobytes())
-    man.update(format_version=1, content_sha256=h.hexdigest(), arrays={k: man["arrays"][k] for k in v1}, functions={})
+    man.update(format_version=version, content_sha256=h.hexdigest(), functions={},
+               arrays={k: {"shape": list(old[k].shape), "dtype": str(old[k].dtype)} for k in old})
     (bundle / "manifest.json").write_text(json.dumps(man))
-    with pytest.raises(export.BundleError, match=r"format_version 1 is not supported .*upgrade"):
+    with pytest.raises(export.BundleError, match=rf"format_version {version} is not supported .*upgrade"):
         export.load_bundle(bundle)
     bundle_mod.upgrade_bundle(bundle)
-    _, _, p1 = export.load_bundle(bundle)
+    man1, _, p1 = export.load_bundle(bundle)
+    assert man1["source"]["upgraded_from_format"][-1] == version
+    p0 = p0.replace(rbf=p0.rbf.replace(weights=jnp.asarray(old["rbf.weights"], jnp.float64)))
     for a, b in zip(jax.tree_util.tree_leaves(p0), jax.tree_util.tree_leaves(p1)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 

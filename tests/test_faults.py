@@ -225,6 +225,14 @@ def test_actuator_faults_in_a_rollout():
     assert np.all(ratio <= 1 + 1e-12) and np.all(ratio >= 0.5 - 1e-12) and ratio.mean() < 0.9
     replay = jax.vmap(lambda x, a: sim.plant_step(IBVS, x, a))(tr.states[:-1], tr.u_applied)
     np.testing.assert_allclose(np.asarray(replay), X[1:], atol=1e-12)
+    # D11: the controller's motion residual (odometry against the command's prediction) is 0 on
+    # the fault-free plant and not under delay or slip
+    lim = kin.Limits.from_config(IBVS.robot, tr.states.dtype)
+    resid = jax.jit(jax.vmap(lambda x0, u, x1: ctl.motion_residual(x0, u, x1, IBVS.sim.dt, lim)))
+    assert float(jnp.max(resid(plain.states[:-1], plain.u, plain.states[1:]))) < 1e-9
+    assert float(jnp.mean(resid(tr.states[:-1], tr.u, tr.states[1:]))) > 1e-3
+    tr_d, _ = ibvs_rollout(with_(delay=2))
+    assert float(jnp.mean(resid(tr_d.states[:-1], tr_d.u, tr_d.states[1:]))) > 1e-3
 
 
 def test_depth_error_reaches_the_controller():

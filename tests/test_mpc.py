@@ -155,3 +155,15 @@ def test_bad_observations_fall_back_to_safe_inputs():
     assert not bool(info.fallback)
     assert int(info.flags) & ctl.FLAG_BAD_PIXELS and int(info.flags) & ctl.FLAG_BAD_LIDAR
     assert np.all(np.isfinite(np.asarray(u))) and np.all(np.isfinite(np.asarray(info.plan)))
+    # D11, the same program: the low-passed motion residual stays 0 when the odometry is where the
+    # last command takes the robot, and rises by dt / tau times the residual when the robot stood still
+    dt, tau = CFG.sim.dt, CFG.controller.adp.context.motion_tau_s
+    u_last = jnp.asarray([0.3, 0.2, 0.1, -0.1], DT)
+    cs_m = cs.replace(has_prev=jnp.asarray(True), u_last=u_last, motion_residual=jnp.asarray(0.0, DT))
+    _, cs1, info = step(cs_m, obs.replace(state=kin.integrate(cs.state_prev, u_last, dt, LIM)))
+    assert abs(float(info.motion_residual)) < 1e-12 and abs(float(cs1.motion_residual)) < 1e-12
+    _, cs1, info = step(cs_m, obs.replace(state=cs.state_prev))
+    rate = np.maximum(np.abs(np.asarray(LIM.u_min)), np.abs(np.asarray(LIM.u_max))) * dt
+    moved = np.asarray(kin.integrate(cs.state_prev, u_last, dt, LIM)) - np.asarray(cs.state_prev)
+    per = np.array([np.hypot(moved[0], moved[1]), moved[2], moved[3], moved[4]]) / rate
+    np.testing.assert_allclose(float(cs1.motion_residual), dt / tau * np.sqrt(np.mean(per ** 2)), rtol=1e-9)

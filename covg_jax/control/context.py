@@ -6,11 +6,17 @@ controller, acts on the gimbal only (D3: the base follows the guidance), so neit
 the critic could change success, SPL or time to success (docs/training.md, issue 16). The context
 map keeps eq. 44's form, an RBF network over margins, and schedules what the closed loop depends on:
 
-    c   = [m_fov, m_cond, m_control, m_obs, m_goal, m_free, m_err]  in [0, 1]^7
+    c   = [m_fov, m_cond, m_control, m_obs, m_goal, m_free, m_err, m_motion]  in [0, 1]^8
           (eq. 43's four margins; m_goal = exp(-|g - p| / goal_scale), 0 without a goal estimate;
            m_free = clip(m_c / lookahead, 0, 1), the corridor margin of eq. 10; m_err =
-           exp(-rms(s - s*) / error_scale_px))
-    o   = b + W^T phi(c),   phi_i(c) = exp(-||c - c_i||^2 / (2 beta_i^2))           (eq. 44's features)
+           exp(-rms(s - s*) / error_scale_px); m_motion = exp(-r / motion_scale), r the low-passed
+           residual between the odometry's motion and the motion the last command predicts (D11):
+           1 on a plant that does what it is told, lower under latency, gain errors and slip)
+    o   = b + W^T phi(c) + A^T c,   phi_i(c) = exp(-||c - c_i||^2 / (2 beta_i^2))   (eq. 44's features)
+
+(``A``, D11: the RBF network's affine complement, so that a schedule that follows one feature
+monotonically, e.g. the goal gain falling with m_motion, is 2 parameters rather than a fit over
+32 bumps in 8 dimensions.)
     terminal_share = max(0, tanh(o_0))         in [0, 1]: base columns of the critic's terminal cost
                                                 (eq. 38): the base helps close the image error
     speed          = 1 + 0.5 tanh(o_1)         in [0.5, 1.5]: scales the guidance's v_ref
@@ -30,7 +36,7 @@ import numpy as np
 from flax import struct
 from jax import Array
 
-FEATURES = ("m_fov", "m_cond", "m_control", "m_obs", "m_goal", "m_free", "m_err")
+FEATURES = ("m_fov", "m_cond", "m_control", "m_obs", "m_goal", "m_free", "m_err", "m_motion")
 SCHEDULES = ("terminal_share", "speed", "goal_gain", "clearance", "heading")
 # ranges of each schedule (for plots, the authority sweep and docs): (low, neutral, high)
 RANGES = {"terminal_share": (0.0, 0.0, 1.0), "speed": (0.5, 1.0, 1.5), "goal_gain": (0.5, 1.0, 2.0),
@@ -39,12 +45,14 @@ RANGES = {"terminal_share": (0.0, 0.0, 1.0), "speed": (0.5, 1.0, 1.5), "goal_gai
 
 @struct.dataclass
 class ContextParams:
-    """RBF context map: ``centres (Nc, 7)``, ``log_widths (Nc,)``, ``weights (Nc, 5)``, ``bias (5,)``."""
+    """RBF context map: ``centres (Nc, 8)``, ``log_widths (Nc,)``, ``weights (Nc, 5)``, ``bias (5,)``,
+    ``linear (8, 5)`` (the affine part A)."""
 
     centres: Array
     log_widths: Array
     weights: Array
     bias: Array
+    linear: Array
 
 
 @struct.dataclass
@@ -72,29 +80,40 @@ def _halton(n: int, dim: int) -> np.ndarray:
 
 
 def default_params(num_centres: int = 32, width: float = 0.5, dtype=None) -> ContextParams:
-    """The neutral map (weights and bias 0: the hand-tuned controller) with ``num_centres`` centres
-    on a Halton set over [0, 1]^7 (a grid would need g^7 centres) and all widths ``width``."""
+    """The neutral map (weights, bias and linear part 0: the hand-tuned controller) with
+    ``num_centres`` centres on a Halton set over [0, 1]^8 (a grid would need g^8 centres) and all
+    widths ``width``. The Halton set's first 7 columns are the 7-feature map's (format-2 bundles
+    upgrade by adding the 8th, ``halton_column``)."""
     dt = dtype or jnp.zeros(()).dtype
     c = _halton(num_centres, len(FEATURES))
     return ContextParams(centres=jnp.asarray(c, dt), log_widths=jnp.full((num_centres,), np.log(width), dt),
-                         weights=jnp.zeros((num_centres, len(SCHEDULES)), dt), bias=jnp.zeros((len(SCHEDULES),), dt))
+                         weights=jnp.zeros((num_centres, len(SCHEDULES)), dt), bias=jnp.zeros((len(SCHEDULES),), dt),
+                         linear=jnp.zeros((len(FEATURES), len(SCHEDULES)), dt))
+
+
+def halton_column(num_centres: int, j: int) -> np.ndarray:
+    """Column ``j`` of the default centres (``default_params``) alone."""
+    return _halton(num_centres, j + 1)[:, j]
 
 
 def features(margins: Array, goal_distance: Array, have_goal: Array, corridor_margin: Array, rms_error_px: Array,
-             lookahead: float, goal_scale: float = 1.0, error_scale_px: float = 50.0) -> Array:
-    """The context c in [0, 1]^7 (module docstring) from eq. 43's margins and three more."""
+             motion_residual: Array, lookahead: float, goal_scale: float = 1.0, error_scale_px: float = 50.0,
+             motion_scale: float = 0.1) -> Array:
+    """The context c in [0, 1]^8 (module docstring) from eq. 43's margins and four more."""
     dtype = margins.dtype
     m_goal = jnp.where(have_goal & jnp.isfinite(goal_distance), jnp.exp(-jnp.where(jnp.isfinite(goal_distance), goal_distance, 0.0) / goal_scale), 0.0)
     m_free = jnp.clip(jnp.where(jnp.isfinite(corridor_margin), corridor_margin, lookahead) / lookahead, 0.0, 1.0)
     m_err = jnp.where(jnp.isfinite(rms_error_px), jnp.exp(-jnp.maximum(rms_error_px, 0.0) / error_scale_px), 0.0)
-    return jnp.concatenate([margins, jnp.stack([m_goal, m_free, m_err]).astype(dtype)])
+    r = jnp.where(jnp.isfinite(motion_residual), jnp.maximum(motion_residual, 0.0), jnp.inf)
+    m_motion = jnp.exp(-r / motion_scale)
+    return jnp.concatenate([margins, jnp.stack([m_goal, m_free, m_err, m_motion]).astype(dtype)])
 
 
 def outputs(params: ContextParams, c: Array) -> Array:
-    """``o = b + W^T phi(c)`` (5,), the logits of the schedules."""
+    """``o = b + W^T phi(c) + A^T c`` (5,), the logits of the schedules."""
     d2 = jnp.sum((c[None, :] - params.centres) ** 2, axis=-1)
     phi = jnp.exp(-d2 / (2.0 * jnp.exp(2.0 * params.log_widths)))
-    return params.bias + phi @ params.weights
+    return params.bias + phi @ params.weights + c @ params.linear
 
 
 def schedule(o: Array) -> Schedule:
@@ -132,8 +151,21 @@ def constant(values: dict, base: ContextParams) -> ContextParams:
         if k not in SCHEDULES:
             raise ValueError(f"unknown context schedule {k!r}; known: {', '.join(SCHEDULES)}")
         b[SCHEDULES.index(k)] = bias_for(k, v)
-    return base.replace(weights=jnp.zeros_like(base.weights), bias=jnp.asarray(b, base.bias.dtype))
+    return base.replace(weights=jnp.zeros_like(base.weights), linear=jnp.zeros_like(base.linear), bias=jnp.asarray(b, base.bias.dtype))
 
 
-__all__ = ["FEATURES", "SCHEDULES", "RANGES", "ContextParams", "Schedule", "default_params", "features", "outputs",
+def gated(values: dict, base: ContextParams, feature: str = "m_motion") -> ContextParams:
+    """``base`` with its weights zeroed and every schedule in ``values`` at that value where
+    ``feature`` is 0 and neutral where it is 1 (logit ``b (1 - c_feature)``; the others neutral): a
+    hand-made map that acts only on what the one feature senses (e.g. ``{"goal_gain": 0.5}`` on
+    ``m_motion``: the slower approach only where the plant does not do what it is told, D11)."""
+    if feature not in FEATURES:
+        raise ValueError(f"unknown context feature {feature!r}; known: {', '.join(FEATURES)}")
+    out = constant(values, base)
+    lin = np.zeros(np.shape(base.linear))
+    lin[FEATURES.index(feature)] = -np.asarray(out.bias, float)
+    return out.replace(linear=jnp.asarray(lin, base.linear.dtype))
+
+
+__all__ = ["gated", "FEATURES", "SCHEDULES", "RANGES", "ContextParams", "Schedule", "default_params", "features", "outputs", "halton_column",
            "schedule", "neutral", "bias_for", "constant"]

@@ -87,6 +87,7 @@ class ControllerState:
     goal_have: Array  # bool: goal_q holds an accepted estimate
     guide_choice: Array  # the guidance's last chosen world heading (hysteresis, guidance.py)
     goal_v: Array  # (2,) low-pass world velocity of the virtual goal (moving targets)
+    motion_residual: Array  # low-passed odometry-vs-command motion residual (D11, ``motion_residual``)
 
 
 @struct.dataclass
@@ -111,6 +112,7 @@ class StepInfo:
     goal_xy: Array  # (2,) the base goal the controller steers to (NaN where it has none)
     goal_v: Array  # (2,) the goal's estimated world velocity (m/s; 0 for VICG and the baselines)
     schedule: Array  # (5,) the context map's schedules (context.SCHEDULES; neutral for VICG and the baselines)
+    motion_residual: Array  # the low-passed motion residual the context map sees (D11; 0 for VICG and the baselines)
 
 
 def init_params(cfg: Config, dtype=jnp.float32) -> ControllerParams:
@@ -146,7 +148,22 @@ def init_state(cfg: Config, params: ControllerParams, obs: Observation | None = 
         goal_have=jnp.asarray(False),
         guide_choice=jnp.zeros((), dtype),
         goal_v=jnp.zeros(2, dtype),
+        motion_residual=jnp.zeros((), dtype),
     )
+
+
+def motion_residual(state_prev: Array, u_last: Array, x: Array, dt: float, limits: kin.Limits) -> Array:
+    """D11: how far the plant's last step departed from what its command predicts, in units of
+    the input's range: the odometry's [x, y, theta, psi, phi] against ``kin.integrate(state_prev,
+    u_last)`` (eq. 8, exact for the commanded constant input), each channel's error divided by
+    ``dt`` times its rate limit (the xy error by v_max), the rms over the four channels. 0 (to
+    round-off) on a plant that does what it is told; latency, gain errors and slip raise it."""
+    pred = kin.integrate(state_prev, u_last, dt, limits)
+    d = x - pred
+    ang = vicg.wrap(d[2:])
+    rate = jnp.maximum(jnp.maximum(jnp.abs(limits.u_min), jnp.abs(limits.u_max)), 1e-9) * dt
+    res = jnp.stack([jnp.sqrt(d[0] ** 2 + d[1] ** 2 + 1e-24) / rate[0], ang[0] / rate[1], ang[1] / rate[2], ang[2] / rate[3]])
+    return jnp.sqrt(jnp.mean(res ** 2))
 
 
 def qp_settings(cfg: Config, dtype=jnp.float64) -> qp.QPSettings:
@@ -202,6 +219,7 @@ class Prepared:
     goal_xy: Array
     goal_v: Array
     schedule: context.Schedule
+    motion_residual: Array
 
 
 def schedule_array(sc: context.Schedule) -> Array:
@@ -257,6 +275,12 @@ def prepare(
     )
     Z = est.Z
 
+    # D11: the plant's motion against its command, low-passed (the context map's m_motion)
+    a_mot = min(dt / c.adp.context.motion_tau_s, 1.0)
+    r_mot = jax.lax.stop_gradient(motion_residual(cstate.state_prev, cstate.u_last, x, dt, limits))
+    mot = jnp.where(cstate.has_prev & state_ok & jnp.isfinite(r_mot), (1.0 - a_mot) * cstate.motion_residual + a_mot * r_mot,
+                    cstate.motion_residual)
+
     # 3. margins and risk factor
     A0 = kin.feature_jacobian(K, x, geom, s, Z)
     r_plan, half_width = planning_radii(cfg)
@@ -311,7 +335,7 @@ def prepare(
         fresh = gest.ok & cstate.goal_have & jnp.all(jnp.isfinite(v_meas))
         goal_v = jnp.where(fresh, (1.0 - a) * cstate.goal_v + a * v_meas, cstate.goal_v)
         # D10: the context map schedules the guidance and the terminal cost
-        sched = context_schedule(cfg, params.context, m, g_xy, have_goal, x, clr.m_c, s, s_star, visible)
+        sched = context_schedule(cfg, params.context, m, g_xy, have_goal, x, clr.m_c, s, s_star, visible, mot)
         gd = guidance.guide(gc, x[:3], g_xy, scan.points, scan.hit, theta_t, cstate.guide_choice, cstate.has_prev,
                             r_plan, 0.5 * math.radians(cfg.lidar.fov_deg), cfg.robot.v_max, cfg.robot.pan_max,
                             goal_velocity=goal_v, speed_scale=sched.speed, goal_gain_scale=sched.goal_gain,
@@ -352,14 +376,15 @@ def prepare(
         x=x, s=s, visible=visible, any_visible=any_visible, state_ok=state_ok, finite_px=finite_px, lidar_bad=lidar_bad,
         depth=est, A0=A0, clearance=clr, margins=m, kappa=kappa, e=e, critic=critic, td_delta=td_delta, guidance=g,
         U_bar=U_bar, problem=prob, goal=gest, guide=gd, goal_xy=jnp.where(use_goal, g_xy, jnp.nan), goal_v=goal_v,
-        schedule=sched,
+        schedule=sched, motion_residual=mot,
     )
 
 
 def context_schedule(cfg: Config, ctx: context.ContextParams, margins: Array, g_xy: Array, have_goal: Array, x: Array,
-                     m_c: Array, s: Array, s_star: Array, visible: Array) -> context.Schedule:
-    """D10: the context features (eq. 43's margins, goal proximity, corridor margin, image error)
-    through the context map; neutral when ``controller.adp.context.enabled`` is false."""
+                     m_c: Array, s: Array, s_star: Array, visible: Array, motion: Array) -> context.Schedule:
+    """D10-D11: the context features (eq. 43's margins, goal proximity, corridor margin, image
+    error, motion residual) through the context map; neutral when ``controller.adp.context.enabled``
+    is false."""
     cc = cfg.controller.adp.context
     dtype = s.dtype
     if not cc.enabled:
@@ -368,7 +393,8 @@ def context_schedule(cfg: Config, ctx: context.ContextParams, margins: Array, g_
     err = jnp.where(jnp.repeat(visible, 2), s - s_star, 0.0)
     rms = jnp.sqrt(jnp.sum(err * err) / jnp.maximum(2.0 * jnp.sum(visible), 1.0))
     rms = jnp.where(jnp.any(visible), rms, jnp.inf)
-    feats = context.features(margins, dg, have_goal, m_c, rms, cfg.controller.guidance.lookahead, cc.goal_scale, cc.error_scale_px)
+    feats = context.features(margins, dg, have_goal, m_c, rms, motion, cfg.controller.guidance.lookahead, cc.goal_scale,
+                             cc.error_scale_px, cc.motion_scale)
     return context.schedule(context.outputs(ctx, feats))
 
 
@@ -444,6 +470,7 @@ def step(
         goal_have=cstate.goal_have | pre.goal.ok,
         guide_choice=pre.guide.choice,
         goal_v=pre.goal_v,
+        motion_residual=pre.motion_residual,
     )
     info = StepInfo(
         qp_status=sol.status,
@@ -466,5 +493,6 @@ def step(
         goal_xy=pre.goal_xy,
         goal_v=pre.goal_v,
         schedule=schedule_array(pre.schedule),
+        motion_residual=pre.motion_residual,
     )
     return u, new_state, info

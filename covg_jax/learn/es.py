@@ -6,6 +6,8 @@ faults of ``covg robustness`` randomized by the training families (domain random
 
     theta  = [context bias (5), critic log-scales (2)]            (``what: constant``: kappa fixed)
            + [context weights (Nc x 5)]                           (``what: context``: the learned map)
+           + [context affine part A (8 x 5)]                      (``what: affine``: the map's linear
+                                                                   part alone, D11, RBF weights 0)
     P_risk = exp(a_r) I, P_safe = exp(a_s) I                      (SPD by construction, eq. 46)
     reward = w_success success + w_spl SPL + w_time success (1 - t_success / T) - w_collision collision
     fitness(theta_i) = mean reward over the generation's scenes   (every member on the same scenes,
@@ -45,7 +47,7 @@ from covg_jax.sim import scoring, sweep
 class ESConfig:
     """The ``es`` section of an ES training file (every key checked by the strict loader)."""
 
-    what: str = _f("context", choices=("context", "constant"))  # the learned map, or constants (kappa fixed)
+    what: str = _f("context", choices=("context", "constant", "affine"))  # the RBF map, constants (kappa fixed), or the affine part
     generations: int = _f(32, ge=1)
     population: int = _f(8, ge=2)  # members per generation (antithetic pairs: even)
     scenes: int = _f(32, ge=1)  # fresh training scenes per generation
@@ -84,9 +86,15 @@ class Distribution:
 N_CRITIC = 2  # log-scales of P_risk and P_safe
 
 
+def _learned_block(esc: ESConfig, params: ctl.ControllerParams):
+    """The context array theta carries beyond the bias: the RBF weights, the affine part, or none."""
+    return {"context": params.context.weights, "affine": params.context.linear}.get(esc.what)
+
+
 def theta_size(esc: ESConfig, params: ctl.ControllerParams) -> int:
     n = len(context.SCHEDULES) + N_CRITIC
-    return n + (int(np.prod(params.context.weights.shape)) if esc.what == "context" else 0)
+    blk = _learned_block(esc, params)
+    return n + (0 if blk is None else int(np.prod(blk.shape)))
 
 
 def initial_theta(esc: ESConfig, params: ctl.ControllerParams) -> np.ndarray:
@@ -96,8 +104,9 @@ def initial_theta(esc: ESConfig, params: ctl.ControllerParams) -> np.ndarray:
     th[:nb] = np.asarray(params.context.bias)
     th[nb] = float(np.mean(np.diag(np.asarray(params.critic.L_risk))))
     th[nb + 1] = float(np.mean(np.diag(np.asarray(params.critic.L_safe))))
-    if esc.what == "context":
-        th[nb + N_CRITIC:] = np.asarray(params.context.weights).reshape(-1)
+    blk = _learned_block(esc, params)
+    if blk is not None:
+        th[nb + N_CRITIC:] = np.asarray(blk).reshape(-1)
     return th
 
 
@@ -109,7 +118,8 @@ def params_of(esc: ESConfig, base: ctl.ControllerParams, theta) -> ctl.Controlle
     eye = jnp.eye(n, dtype=theta.dtype)
     critic = adp.CriticParams(L_risk=theta[nb] * eye, L_safe=theta[nb + 1] * eye)
     weights = theta[nb + N_CRITIC:].reshape(base.context.weights.shape) if esc.what == "context" else jnp.zeros_like(base.context.weights)
-    return base.replace(critic=critic, context=base.context.replace(bias=theta[:nb], weights=weights))
+    linear = theta[nb + N_CRITIC:].reshape(base.context.linear.shape) if esc.what == "affine" else jnp.zeros_like(base.context.linear)
+    return base.replace(critic=critic, context=base.context.replace(bias=theta[:nb], weights=weights, linear=linear))
 
 
 # --------------------------------------------------------------------------------------------

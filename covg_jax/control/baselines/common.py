@@ -126,7 +126,7 @@ def info(cfg: Config, dtype, **fields) -> ctl.StepInfo:
         margins=jnp.ones(4, dtype), theta_ref=z, delta_oa=z, f_net=z, d_min=jnp.asarray(cfg.lidar.max_range, dtype),
         m_c=jnp.asarray(cfg.lidar.max_range, dtype), td_delta=z, depth=jnp.zeros(4, dtype), stage_cost=z,
         plan=jnp.zeros((H, 4), dtype), v_ref=z, goal_xy=jnp.full((2,), jnp.nan, dtype), goal_v=jnp.zeros(2, dtype),
-        schedule=ctl.schedule_array(context.neutral(dtype)),
+        schedule=ctl.schedule_array(context.neutral(dtype)), motion_residual=z,
     )
     base.update(fields)
     return ctl.StepInfo(**base)
