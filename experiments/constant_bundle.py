@@ -3,6 +3,10 @@ alternative a learned context map is compared with (issue 28; docs/training.md).
 
     python experiments/constant_bundle.py --set goal_gain=0.5 --out out/bundles/goal_gain_0.5
     python experiments/constant_bundle.py --gated-goal-gain 0.5 --out out/bundles/gated_goal_gain
+    python experiments/constant_bundle.py --set goal_gain=0.5 --gate m_motion --out out/bundles/motion_gated
+
+``--gate FEATURE``: the ``--set`` values where FEATURE is 0, neutral where it is 1 (``context.gated``,
+D11: e.g. the slower approach only where the plant does not do what it is told).
 
 ``--gated-goal-gain G``: instead of a constant, the context map fitted (least squares over random
 context samples) to a goal gain of G beyond 0.6 m of the goal and 1 within 0.2 m (a hand-made map).
@@ -53,6 +57,8 @@ def main(argv=None) -> int:
                     help=f"a constant schedule value (repeatable); schedules: {', '.join(context.SCHEDULES)}")
     ap.add_argument("--gated-goal-gain", type=float, default=None, metavar="G",
                     help="fit the map to a goal gain G far from the goal and 1 near it (instead of --set)")
+    ap.add_argument("--gate", default=None, metavar="FEATURE", choices=context.FEATURES,
+                    help="apply the --set values only where this context feature is 0 (neutral where it is 1)")
     ap.add_argument("--out", required=True, help="bundle folder to write")
     args = ap.parse_args(argv)
     values = {}
@@ -64,6 +70,9 @@ def main(argv=None) -> int:
     if args.gated_goal_gain is not None:
         params = base.replace(context=gated_goal_gain(base.context, args.gated_goal_gain))
         values = {"gated_goal_gain": args.gated_goal_gain}
+    elif args.gate is not None:
+        params = base.replace(context=context.gated(values, base.context, args.gate))
+        values = {**values, "gate": args.gate}
     else:
         params = base.replace(context=context.constant(values, base.context))
     bundle.write_bundle(args.out, cfg, params, ("float64", "float32"), source={"context": values})

@@ -168,3 +168,14 @@ def test_tiny_end_to_end(tmp_path, capsys):
     assert "## tiny" in md and "(reference)" in md and "evaluate.png" in md
     ev.render(out)  # the report re-rendered from evaluate.json is the same
     assert (out / "evaluate.md").read_text() == md
+
+
+def test_the_figure_draws_an_interval_that_misses_its_estimate_by_round_off(tmp_path):
+    """A Wilson or bootstrap interval of all-equal values can end 1 ulp inside its estimate;
+    matplotlib refuses negative error bars, and that lost a finished evaluation's report."""
+    one = 1.0 - 2.0 ** -52
+    m = {"success": {"rate": 1.0, "ci95": [0.93, one]}, "spl": {"mean": 0.5, "ci95": [0.5 + 1e-17, 0.5]}}
+    summary = {"settings": {"suite": "t", "methods": [{"label": "a"}, {"label": "b"}]},
+               "families": {"f": {"valid_scenes": 4, "methods": {"a": m, "b": m}}}}
+    path = ev.figure(summary, tmp_path / "e.png")
+    assert path.exists() and path.stat().st_size > 1000

@@ -41,6 +41,7 @@ import functools
 import json
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -619,7 +620,10 @@ def evaluate(suite: Suite | str = "suite", methods=None, reference: str | None =
         return summary
     with atomic_folder(Path(out)) as partial:
         write_per_scene(partial / "per_scene.csv", per_scene, specs)
-        figure(summary, partial / "evaluate.png")
+        try:  # a figure must not lose the computed report (render() redraws it from evaluate.json)
+            figure(summary, partial / "evaluate.png")
+        except Exception as exc:  # noqa: BLE001
+            warnings.warn(f"evaluate.png not written ({type(exc).__name__}: {exc}); the tables and per_scene.csv are", stacklevel=2)
         summary["timing"]["total_s"] = time.perf_counter() - t_start
         (partial / "evaluate.md").write_text(markdown(summary))
         (partial / "evaluate.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
@@ -783,7 +787,8 @@ def figure(summary: dict, path: Path) -> Path:
                 if not math.isfinite(y):
                     continue
                 ax.bar(i, y, 0.7, color=colours(i % 10), label=lb if j == 0 and row == 0 else None)
-                ax.errorbar(i, y, yerr=[[y - lo], [hi - y]], color="k", capsize=3, lw=1)
+                # an interval can miss its point estimate by round-off (a bootstrap of equal values)
+                ax.errorbar(i, y, yerr=[[max(y - lo, 0.0)], [max(hi - y, 0.0)]], color="k", capsize=3, lw=1)
                 ax.text(i, 0.02, f"{100 * y:.0f}%" if key == "success" else f"{y:.2f}", ha="center", va="bottom",
                         fontsize=7, color="white" if y > 0.1 else "k")
             ax.set_ylim(0, 1.05)
