@@ -60,9 +60,12 @@ def test_context_features_are_in_the_unit_cube_and_name_the_goal_error_and_motio
     assert float(far[5]) == 1.0 and abs(float(near[5]) - 1 / 3) < 1e-6
 
 
-@pytest.mark.parametrize("what", ["constant", "context", "affine"])
-def test_theta_round_trips_and_the_critic_stays_spd(what):
-    esc = es.ESConfig(what=what)
+@pytest.mark.parametrize("what,schedules,features", [("constant", context.SCHEDULES, context.FEATURES),
+                                                     ("context", context.SCHEDULES, context.FEATURES),
+                                                     ("affine", context.SCHEDULES, context.FEATURES),
+                                                     ("affine", ("goal_gain", "speed"), ("m_motion", "m_goal"))])
+def test_theta_round_trips_and_the_critic_stays_spd(what, schedules, features):
+    esc = es.ESConfig(what=what, schedules=schedules, features=features)
     base = ctl.init_params(CFG, jnp.float64)
     th = np.random.default_rng(2).normal(0, 2, es.theta_size(esc, base))
     p = es.params_of(esc, base, th)
@@ -71,7 +74,18 @@ def test_theta_round_trips_and_the_critic_stays_spd(what):
 
     for P in (adp.p_risk(p.critic), adp.p_safe(p.critic)):
         assert np.all(np.linalg.eigvalsh(np.asarray(P)) > 0)
-    assert es.theta_size(esc, base) == 7 + {"context": 32 * 5, "affine": 8 * 5, "constant": 0}[what]
+    ns = len(schedules)
+    assert es.theta_size(esc, base) == ns + 2 + {"context": 32 * ns, "affine": len(features) * ns, "constant": 0}[what]
+    if what == "affine":  # theta's bias entries are the logits at the reference context c = 1
+        o = np.asarray(context.outputs(p.context, jnp.ones(len(context.FEATURES), jnp.float64)))
+        np.testing.assert_allclose(o[[context.SCHEDULES.index(x) for x in schedules]], th[:ns], rtol=1e-12, atol=1e-12)
+        for j, f in enumerate(context.FEATURES):
+            if f not in features:
+                assert not np.any(np.asarray(p.context.linear[j]))
+    for i, name in enumerate(context.SCHEDULES):  # the schedules theta does not move stay neutral
+        if name not in schedules:
+            assert float(p.context.bias[i]) == 0 and not np.any(np.asarray(p.context.weights[:, i]))
+            assert not np.any(np.asarray(p.context.linear[:, i]))
 
 
 def test_centred_ranks_shape_fitness_and_share_ties():
@@ -80,7 +94,9 @@ def test_centred_ranks_shape_fitness_and_share_ties():
     assert abs(es.centred_ranks(np.arange(8.0)).sum()) < 1e-12
 
 
-@pytest.mark.parametrize("field,value,word", [("population", 3, "even"), ("what", "both", "what"), ("sigma", 0.0, "sigma")])
+@pytest.mark.parametrize("field,value,word", [("population", 3, "even"), ("what", "both", "what"), ("sigma", 0.0, "sigma"),
+                                              ("schedules", ["goal_gain", "nosuch"], "es.schedules"), ("schedules", [], "es.schedules"),
+                                              ("features", ["m_motion", "m_motion"], "es.features")])
 def test_es_config_is_strict(field, value, word):
     with pytest.raises(ConfigError, match=word):
         build_dataclass(es.ESConfig, {field: value}, "es")
@@ -139,3 +155,16 @@ def test_a_gated_context_acts_only_where_its_feature_senses_something():
     assert 0.5 < float(at(0.5).goal_gain) < 1.0
     with pytest.raises(ValueError, match="m_nosuch"):
         context.gated({"goal_gain": 0.5}, base, "m_nosuch")
+
+
+@pytest.mark.parametrize("name", ["train_es", "train_es_constant", "train_es_affine", "train_es_motion"])
+def test_every_shipped_es_training_file_loads(name):
+    from pathlib import Path
+
+    from covg_jax import train_cli
+
+    path = Path(es.__file__).resolve().parent.parent / "configs" / f"{name}.yaml"
+    esc, dists, _ = train_cli.load_es_file(path)
+    assert dists and esc.population % 2 == 0
+    seeds = {esc.seed + 1000 * g + i for g in range(esc.generations) for i in range(len(dists))}
+    assert not seeds & {esc.val_seed + i for i in range(len(dists))}  # training and validation scenes disjoint

@@ -7,9 +7,13 @@ faults of ``covg robustness`` randomized by the training families (domain random
     theta  = [context bias (5), critic log-scales (2)]            (``what: constant``: kappa fixed)
            + [context weights (Nc x 5)]                           (``what: context``: the learned map)
            + [context affine part A (8 x 5)]                      (``what: affine``: the map's linear
-                                                                   part alone, D11, RBF weights 0)
+                                                                   part alone, D11, RBF weights 0;
+                                                                   the bias entries then the logits
+                                                                   at c = 1)
+    (``schedules`` / ``features`` restrict theta to some columns / rows; the rest stays neutral)
     P_risk = exp(a_r) I, P_safe = exp(a_s) I                      (SPD by construction, eq. 46)
     reward = w_success success + w_spl SPL + w_time success (1 - t_success / T) - w_collision collision
+             - w_final_error success min(final error / 10 px, 1)
     fitness(theta_i) = mean reward over the generation's scenes   (every member on the same scenes,
                                                                    keys and fault draws: paired)
     OpenAI-ES: antithetic pairs theta +- sigma eps, centred ranks, Adam on theta (optax).
@@ -62,9 +66,20 @@ class ESConfig:
     w_spl: float = _f(1.0, ge=0.0)
     w_time: float = _f(1.0, ge=0.0)
     w_collision: float = _f(2.0, ge=0.0)
+    w_final_error: float = _f(0.0, ge=0.0)  # per 10 px of final image error of a successful episode (capped at 1)
     keep: int = _f(3, ge=1)  # checkpoints kept
+    schedules: tuple[str, ...] = _f(context.SCHEDULES)  # the schedules theta moves (bias and block columns); the others stay neutral
+    features: tuple[str, ...] = _f(context.FEATURES)  # what: affine: the features (rows of A) theta moves; the others' rows 0
 
     def _check(self, path: str) -> None:
+        bad = [x for x in self.schedules if x not in context.SCHEDULES]
+        if bad or not self.schedules or len(set(self.schedules)) != len(self.schedules):
+            raise ConfigError(f"{path}.schedules", list(self.schedules),
+                              f"a non-empty list of distinct schedules among {', '.join(context.SCHEDULES)}")
+        bad = [x for x in self.features if x not in context.FEATURES]
+        if bad or not self.features or len(set(self.features)) != len(self.features):
+            raise ConfigError(f"{path}.features", list(self.features),
+                              f"a non-empty list of distinct context features among {', '.join(context.FEATURES)}")
         if self.population % 2:
             raise ConfigError(f"{path}.population", self.population, "must be even (antithetic pairs)")
         if self.val_seed == self.seed:
@@ -91,35 +106,65 @@ def _learned_block(esc: ESConfig, params: ctl.ControllerParams):
     return {"context": params.context.weights, "affine": params.context.linear}.get(esc.what)
 
 
-def theta_size(esc: ESConfig, params: ctl.ControllerParams) -> int:
-    n = len(context.SCHEDULES) + N_CRITIC
+def _columns(esc: ESConfig) -> np.ndarray:
+    """Indices (in ``context.SCHEDULES`` order) of the schedules theta moves."""
+    return np.array([context.SCHEDULES.index(x) for x in esc.schedules], int)
+
+
+def _rows(esc: ESConfig, params: ctl.ControllerParams) -> np.ndarray:
+    """Rows of the learned block theta moves: every RBF centre, or the affine part's ``esc.features``."""
+    if esc.what == "affine":
+        return np.array([context.FEATURES.index(x) for x in esc.features], int)
     blk = _learned_block(esc, params)
-    return n + (0 if blk is None else int(np.prod(blk.shape)))
+    return np.arange(0 if blk is None else blk.shape[0])
+
+
+def theta_size(esc: ESConfig, params: ctl.ControllerParams) -> int:
+    return len(esc.schedules) * (1 + len(_rows(esc, params))) + N_CRITIC
 
 
 def initial_theta(esc: ESConfig, params: ctl.ControllerParams) -> np.ndarray:
-    """theta of ``params`` (the critic taken as its mean log-eigenvalue times I)."""
-    nb = len(context.SCHEDULES)
+    """theta of ``params`` (the critic taken as its mean log-eigenvalue times I; the context's
+    bias and block entries of ``esc.schedules``). For ``what: affine`` theta's bias entries are the
+    logits at the reference context c = 1 (every margin full, the plant doing what it is told),
+    b + sum of the learned rows of A: the clean families inform them alone, the slopes A what the
+    features change (a plain bias would move with every slope)."""
+    cols, rows = _columns(esc), _rows(esc, params)
+    nb = len(cols)
     th = np.zeros(theta_size(esc, params))
-    th[:nb] = np.asarray(params.context.bias)
+    th[:nb] = np.asarray(params.context.bias)[cols]
     th[nb] = float(np.mean(np.diag(np.asarray(params.critic.L_risk))))
     th[nb + 1] = float(np.mean(np.diag(np.asarray(params.critic.L_safe))))
     blk = _learned_block(esc, params)
     if blk is not None:
-        th[nb + N_CRITIC:] = np.asarray(blk).reshape(-1)
+        sub = np.asarray(blk)[rows][:, cols]
+        th[nb + N_CRITIC:] = sub.reshape(-1)
+        if esc.what == "affine":
+            th[:nb] += sub.sum(axis=0)
     return th
 
 
 def params_of(esc: ESConfig, base: ctl.ControllerParams, theta) -> ctl.ControllerParams:
-    """The controller parameters of theta (the RBF risk map and the context centres from ``base``)."""
-    nb = len(context.SCHEDULES)
+    """The controller parameters of theta (the RBF risk map and the context centres from ``base``;
+    the schedules outside ``esc.schedules`` neutral, and for ``what: affine`` the rows of A outside
+    ``esc.features`` zero)."""
+    cols, rows = _columns(esc), _rows(esc, base)
+    nb = len(cols)
     theta = jnp.asarray(theta, base.context.bias.dtype)
     n = base.critic.L_risk.shape[0]
     eye = jnp.eye(n, dtype=theta.dtype)
     critic = adp.CriticParams(L_risk=theta[nb] * eye, L_safe=theta[nb + 1] * eye)
-    weights = theta[nb + N_CRITIC:].reshape(base.context.weights.shape) if esc.what == "context" else jnp.zeros_like(base.context.weights)
-    linear = theta[nb + N_CRITIC:].reshape(base.context.linear.shape) if esc.what == "affine" else jnp.zeros_like(base.context.linear)
-    return base.replace(critic=critic, context=base.context.replace(bias=theta[:nb], weights=weights, linear=linear))
+    sub = theta[nb + N_CRITIC:].reshape(len(rows), nb)
+    b = theta[:nb] - (sub.sum(axis=0) if esc.what == "affine" else 0.0)
+    bias = jnp.zeros_like(base.context.bias).at[cols].set(b)
+
+    def block(like, used: bool):
+        z = jnp.zeros_like(like)
+        return z.at[np.ix_(rows, cols)].set(sub) if used else z
+
+    weights = block(base.context.weights, esc.what == "context")
+    linear = block(base.context.linear, esc.what == "affine")
+    return base.replace(critic=critic, context=base.context.replace(bias=bias, weights=weights, linear=linear))
 
 
 # --------------------------------------------------------------------------------------------
@@ -156,7 +201,8 @@ def episode_rewards(esc: ESConfig, b: Batch, params: ctl.ControllerParams) -> di
     T = b.steps * b.run_cfg.sim.dt
     t = np.where(success, np.asarray(m.time_to_success_s, float), T)
     r = (esc.w_success * success + esc.w_spl * spl + esc.w_time * success * (1.0 - np.minimum(t, T) / T)
-         - esc.w_collision * collision)
+         - esc.w_collision * collision
+         - esc.w_final_error * success * np.clip(np.nan_to_num(np.asarray(m.final_error_px, float), nan=10.0) / 10.0, 0.0, 1.0))
     return {"reward": r, "success": success, "spl": spl, "collision": collision, "time_to_success_s": np.where(success, t, np.nan)}
 
 
@@ -265,8 +311,11 @@ def validate(esc: ESConfig, val: list[Batch], base: ctl.ControllerParams, theta)
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     out = {"val_reward": float(np.mean(cat["reward"])), "val_success": float(np.mean(cat["success"])),
            "val_spl": float(np.mean(cat["spl"])), "val_collision": float(np.mean(cat["collision"]))}
-    for b, p in zip(val, parts):
-        out[f"val_success_{b.dist.name}"] = float(np.mean(p["success"]))
+    by_name: dict = {}
+    for b, p in zip(val, parts):  # a family listed twice (weighted round robin) pools its scenes
+        by_name.setdefault(b.dist.name, []).append(p["success"])
+    for name, xs in by_name.items():
+        out[f"val_success_{name}"] = float(np.mean(np.concatenate(xs)))
     return out
 
 
