@@ -66,7 +66,8 @@ def _cmd_show_scene(args) -> int:
     else:
         from covg_jax.sim.scene_sampler import sample_scene
 
-        scene = sample_scene(jax.random.PRNGKey(args.seed), cfg)
+        # one program (op by op the sampler compiled ~300 small ones: most of the command's time)
+        scene = jax.jit(sample_scene, static_argnums=(1,))(jax.random.PRNGKey(args.seed), cfg)
         title = f"{args.config}: random scene, seed {args.seed}" + ("" if bool(scene.valid) else " (REJECTED draw)")
     out = plots.show_scene(cfg, scene, args.out, title=title)
     print(f"wrote {out}")

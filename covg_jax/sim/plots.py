@@ -96,14 +96,21 @@ def draw_image(ax, cfg: Config, s: np.ndarray, s_star: np.ndarray, visible=None)
     ax.set_ylabel("v (px)")
 
 
+@functools.partial(jax.jit, static_argnums=(0,))
+def _start_view(cfg: Config, scene: Scene):
+    """The start's noise-free scan, target points and projection, as one program."""
+    dt = scene.start_state.dtype
+    scan = lidar.scan(scene, scene.start_state[:3], cfg.lidar, None)
+    K = camera.Intrinsics.from_config(cfg.camera, dt)
+    geom = kin.Geometry.from_config(cfg.robot, dt)
+    P = target_points_at(scene, jnp.asarray(0.0, dt))
+    return scan, P, camera.project(K, kin.points_in_camera(scene.start_state, geom, P), cfg.camera.min_depth)
+
+
 def show_scene(cfg: Config, scene: Scene, out: str | Path, title: str = "") -> Path:
     """Top-down map (obstacles, robot, lidar, target, goal) beside the camera image at the start."""
     state = np.asarray(scene.start_state, float)
-    scan = _scan(scene, jnp.asarray(state[:3], scene.start_state.dtype), cfg.lidar)
-    K = camera.Intrinsics.from_config(cfg.camera, scene.start_state.dtype)
-    geom = kin.Geometry.from_config(cfg.robot, scene.start_state.dtype)
-    P = target_points_at(scene, jnp.asarray(0.0, scene.start_state.dtype))
-    proj = camera.project(K, kin.points_in_camera(scene.start_state, geom, P), cfg.camera.min_depth)
+    scan, P, proj = _start_view(cfg, scene)
 
     fig, (ax, axi) = plt.subplots(1, 2, figsize=(13, 6), gridspec_kw=dict(width_ratios=[1.2, 1]))
     draw_obstacles(ax, scene)
