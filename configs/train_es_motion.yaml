@@ -23,3 +23,4 @@ es:
   val_scenes: 12
   val_every: 4
   w_final_error: 0.5      # the final error counts (a slower approach ends farther from converged)
+  shaping: centered       # rewards minus the generation mean: a stress generation, where the gain moves success, outweighs a clean one

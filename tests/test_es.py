@@ -96,7 +96,7 @@ def test_centred_ranks_shape_fitness_and_share_ties():
 
 @pytest.mark.parametrize("field,value,word", [("population", 3, "even"), ("what", "both", "what"), ("sigma", 0.0, "sigma"),
                                               ("schedules", ["goal_gain", "nosuch"], "es.schedules"), ("schedules", [], "es.schedules"),
-                                              ("features", ["m_motion", "m_motion"], "es.features")])
+                                              ("features", ["m_motion", "m_motion"], "es.features"), ("shaping", "zscore", "shaping")])
 def test_es_config_is_strict(field, value, word):
     with pytest.raises(ConfigError, match=word):
         build_dataclass(es.ESConfig, {field: value}, "es")

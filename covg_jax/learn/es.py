@@ -16,7 +16,8 @@ faults of ``covg robustness`` randomized by the training families (domain random
              - w_final_error success min(final error / 10 px, 1)
     fitness(theta_i) = mean reward over the generation's scenes   (every member on the same scenes,
                                                                    keys and fault draws: paired)
-    OpenAI-ES: antithetic pairs theta +- sigma eps, centred ranks, Adam on theta (optax).
+    OpenAI-ES: antithetic pairs theta +- sigma eps, centred ranks (``shaping: ranks``) or the
+    rewards minus the generation's mean (``shaping: centered``), Adam on theta (optax).
 
 One generation runs ``population`` members x ``scenes`` scenes of one training family (round
 robin over ``families``), each member one ``sim.run_batch`` of the same compiled program (the
@@ -68,6 +69,11 @@ class ESConfig:
     w_collision: float = _f(2.0, ge=0.0)
     w_final_error: float = _f(0.0, ge=0.0)  # per 10 px of final image error of a successful episode (capped at 1)
     keep: int = _f(3, ge=1)  # checkpoints kept
+    # ranks: centred ranks within each generation (OpenAI-ES); every generation's step is alike,
+    # however much reward its family has at stake. centered: the rewards minus the generation's
+    # mean, unscaled, so a family where theta moves the outcome much (stress) outweighs one where
+    # it moves it little (Adam sets the overall scale)
+    shaping: str = _f("ranks", choices=("ranks", "centered"))
     schedules: tuple[str, ...] = _f(context.SCHEDULES)  # the schedules theta moves (bias and block columns); the others stay neutral
     features: tuple[str, ...] = _f(context.FEATURES)  # what: affine: the features (rows of A) theta moves; the others' rows 0
 
@@ -273,7 +279,7 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
             for i in range(esc.population):
                 r = episode_rewards(esc, b, params_of(esc, base, theta + esc.sigma * eps[i]))
                 fit[i], succ[i] = float(np.mean(r["reward"])), float(np.mean(r["success"]))
-            w = centred_ranks(fit)
+            w = centred_ranks(fit) if esc.shaping == "ranks" else fit - fit.mean()
             grad = -(w @ eps) / (esc.population * esc.sigma)  # descent direction of -fitness
             upd, opt_state = opt.update(jnp.asarray(grad, jnp.float32), state["opt_state"], state["theta"])
             new_theta = optax.apply_updates(state["theta"], upd)
@@ -337,11 +343,15 @@ def write_curves(out: Path) -> None:
 
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     tr = [h for h in hist if "fitness_mean" in h]
-    ax[0].plot([h["generation"] for h in tr], [h["fitness_mean"] for h in tr], label="population mean")
-    ax[0].plot([h["generation"] for h in tr], [h["fitness_max"] for h in tr], label="best member", alpha=0.6)
+    fams = list(dict.fromkeys(h.get("family", "") for h in tr))  # one line per family: their rewards differ by ~1
+    for i, fam in enumerate(fams):
+        hs = [h for h in tr if h.get("family", "") == fam]
+        col = plt.get_cmap("tab10")(i % 10)
+        ax[0].plot([h["generation"] for h in hs], [h["fitness_mean"] for h in hs], "o-", color=col, label=f"{fam}: population mean")
+        ax[0].plot([h["generation"] for h in hs], [h["fitness_max"] for h in hs], "^:", color=col, alpha=0.6, label=f"{fam}: best member")
     ax[0].set_xlabel("generation")
-    ax[0].set_ylabel("training reward (per episode)")
-    ax[0].legend()
+    ax[0].set_ylabel("training reward (per episode, that generation's family)")
+    ax[0].legend(fontsize=7)
     va = [h for h in hist if "val_success" in h]
     ax[1].plot([h["generation"] for h in va], [h["val_success"] for h in va], "o-", label="held-out success")
     ax[1].plot([h["generation"] for h in va], [h["val_spl"] for h in va], "s-", label="held-out SPL")
