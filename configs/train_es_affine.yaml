@@ -13,6 +13,7 @@ overrides:
 es:
   what: affine
   schedules: [goal_gain]  # 1 bias + 2 critic scales + 8 affine weights
+  affine_form: slope      # theta holds the slopes A
   generations: 12
   population: 8
   scenes: 24              # fresh scenes per generation: 288 distinct over the run

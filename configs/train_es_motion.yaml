@@ -1,6 +1,7 @@
 # Evolution strategy on the goal gain's dependence on the plant (D11, docs/training.md): theta is
-# the goal gain's logit on a clean plant (the reference context c = 1), its slope on m_motion (the
-# plant's motion residual) and the critic's two scales; every other schedule and feature neutral.
+# the goal gain's logit on a clean plant (the reference context c = 1), its logit where m_motion
+# (the plant's motion residual) is 0, and the critic's two scales; every other schedule and
+# feature neutral.
 # Trained on whole episodes of the sweep loop over fresh randomized scenes of four evaluation
 # families (their generators and fault settings, the ES's own training seeds: the families'
 # held-out seeds are never used here); stress and realistic sensors twice in the round robin.
@@ -24,3 +25,4 @@ es:
   val_every: 4
   w_final_error: 0.5      # the final error counts (a slower approach ends farther from converged)
   shaping: centered       # rewards minus the generation mean: a stress generation, where the gain moves success, outweighs a clean one
+  affine_form: ends       # theta: the goal gain's logit on a clean plant (m_motion = 1) and at m_motion = 0

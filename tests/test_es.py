@@ -63,9 +63,12 @@ def test_context_features_are_in_the_unit_cube_and_name_the_goal_error_and_motio
 @pytest.mark.parametrize("what,schedules,features", [("constant", context.SCHEDULES, context.FEATURES),
                                                      ("context", context.SCHEDULES, context.FEATURES),
                                                      ("affine", context.SCHEDULES, context.FEATURES),
-                                                     ("affine", ("goal_gain", "speed"), ("m_motion", "m_goal"))])
+                                                     ("affine", ("goal_gain", "speed"), ("m_motion", "m_goal")),
+                                                     ("affine_slope", ("goal_gain",), ("m_motion",))])
 def test_theta_round_trips_and_the_critic_stays_spd(what, schedules, features):
-    esc = es.ESConfig(what=what, schedules=schedules, features=features)
+    form = "slope" if what == "affine_slope" else "ends"
+    what = what.replace("_slope", "")
+    esc = es.ESConfig(what=what, schedules=schedules, features=features, affine_form=form)
     base = ctl.init_params(CFG, jnp.float64)
     th = np.random.default_rng(2).normal(0, 2, es.theta_size(esc, base))
     p = es.params_of(esc, base, th)
@@ -82,6 +85,11 @@ def test_theta_round_trips_and_the_critic_stays_spd(what, schedules, features):
         for j, f in enumerate(context.FEATURES):
             if f not in features:
                 assert not np.any(np.asarray(p.context.linear[j]))
+        if form == "ends":  # the block entries are the logits with that one feature at 0
+            for i, f in enumerate(features):
+                c = jnp.ones(len(context.FEATURES), jnp.float64).at[context.FEATURES.index(f)].set(0.0)
+                o = np.asarray(context.outputs(p.context, c))[[context.SCHEDULES.index(x) for x in schedules]]
+                np.testing.assert_allclose(o, th[ns + 2 + i * ns: ns + 2 + (i + 1) * ns], rtol=1e-10, atol=1e-10)
     for i, name in enumerate(context.SCHEDULES):  # the schedules theta does not move stay neutral
         if name not in schedules:
             assert float(p.context.bias[i]) == 0 and not np.any(np.asarray(p.context.weights[:, i]))

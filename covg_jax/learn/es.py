@@ -74,6 +74,10 @@ class ESConfig:
     # mean, unscaled, so a family where theta moves the outcome much (stress) outweighs one where
     # it moves it little (Adam sets the overall scale)
     shaping: str = _f("ranks", choices=("ranks", "centered"))
+    # what: affine, theta's entry per feature f: slope, A_f itself; ends, the logit at c = 1 with
+    # c_f = 0 (o = o(1) c_f + o(f at 0) (1 - c_f) for one feature): a family where c_f = 1 then
+    # informs o(1) alone and one where c_f is near 0 mostly the other end, where a slope moved both
+    affine_form: str = _f("ends", choices=("slope", "ends"))
     schedules: tuple[str, ...] = _f(context.SCHEDULES)  # the schedules theta moves (bias and block columns); the others stay neutral
     features: tuple[str, ...] = _f(context.FEATURES)  # what: affine: the features (rows of A) theta moves; the others' rows 0
 
@@ -133,8 +137,9 @@ def initial_theta(esc: ESConfig, params: ctl.ControllerParams) -> np.ndarray:
     """theta of ``params`` (the critic taken as its mean log-eigenvalue times I; the context's
     bias and block entries of ``esc.schedules``). For ``what: affine`` theta's bias entries are the
     logits at the reference context c = 1 (every margin full, the plant doing what it is told),
-    b + sum of the learned rows of A: the clean families inform them alone, the slopes A what the
-    features change (a plain bias would move with every slope)."""
+    b + sum of the learned rows of A (a plain bias would move with every slope), and its block
+    entries the slopes A (``affine_form: slope``) or the logits at c = 1 with one feature at 0
+    (``ends``)."""
     cols, rows = _columns(esc), _rows(esc, params)
     nb = len(cols)
     th = np.zeros(theta_size(esc, params))
@@ -144,9 +149,11 @@ def initial_theta(esc: ESConfig, params: ctl.ControllerParams) -> np.ndarray:
     blk = _learned_block(esc, params)
     if blk is not None:
         sub = np.asarray(blk)[rows][:, cols]
-        th[nb + N_CRITIC:] = sub.reshape(-1)
         if esc.what == "affine":
             th[:nb] += sub.sum(axis=0)
+            if esc.affine_form == "ends":  # the logit with feature f at 0, the others at 1
+                sub = th[None, :nb] - sub
+        th[nb + N_CRITIC:] = sub.reshape(-1)
     return th
 
 
@@ -161,6 +168,8 @@ def params_of(esc: ESConfig, base: ctl.ControllerParams, theta) -> ctl.Controlle
     eye = jnp.eye(n, dtype=theta.dtype)
     critic = adp.CriticParams(L_risk=theta[nb] * eye, L_safe=theta[nb + 1] * eye)
     sub = theta[nb + N_CRITIC:].reshape(len(rows), nb)
+    if esc.what == "affine" and esc.affine_form == "ends":
+        sub = theta[None, :nb] - sub  # A_f = o(c = 1) - o(c = 1 but c_f = 0)
     b = theta[:nb] - (sub.sum(axis=0) if esc.what == "affine" else 0.0)
     bias = jnp.zeros_like(base.context.bias).at[cols].set(b)
 
