@@ -199,6 +199,8 @@ def test_fuzzed_bags_never_fail_other_than_with_a_bag_error(recorded, controller
     assert np.all(res.u <= np.asarray(lim.u_max) + 1e-9) and np.all(res.u >= np.asarray(lim.u_min) - 1e-9)
 
 
+# slow tier (the CI run's 20-minute rule, ~40 s): the fast suite records a bag and reads it with both readers
+@pytest.mark.slow
 def test_covg_run_bag_writes_a_readable_bag(tmp_path, capsys):
     """The README's record command: `covg run CONFIG --bag DIR` (float32 here)."""
     dest = tmp_path / "run_bag"

@@ -50,6 +50,9 @@ def test_settings_from_flags_environment_and_slurm():
         dist.settings_from(environ={"COVG_NUM_PROCESSES": "two"})
 
 
+# slow tier (the CI run's 20-minute rule): two processes each compile the closed loop (~80-120 s); the
+# fast suite keeps two real processes that join and exit, one that never joins, one killed
+@pytest.mark.slow
 def test_two_process_sweep_equals_the_one_process_sweep(tmp_path):
     """The same 6 scenes (IBVS, 20 steps): per_scene.csv from 2 processes has the single process's
     outcomes exactly and its continuous figures to float32 round-off; process 1 writes nothing."""

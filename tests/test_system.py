@@ -4,6 +4,7 @@ as the per-function builders, and a step given it equals a step that builds its 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from covg_jax.config import resolve_config
 from covg_jax.control import controller as ctl
@@ -27,6 +28,8 @@ def test_system_holds_what_the_config_builds():
     assert len(jax.tree_util.tree_leaves(sy)) == len(jax.tree_util.tree_leaves((sy.K, sy.geom, sy.limits))) + 1
 
 
+# slow tier (the CI run's 20-minute rule, ~45 s: two controller steps in one program)
+@pytest.mark.slow
 def test_a_step_given_the_system_equals_one_that_builds_it():
     scene = scene_from_config(CFG, jnp.float32)
     params = ctl.init_params(CFG, jnp.float32)
