@@ -77,10 +77,11 @@ def params_from_arrays(arrays: dict[str, np.ndarray], dtype=jnp.float64) -> ctl.
     return ctl.ControllerParams(**groups)
 
 
-def arrays_hash(arrays: dict[str, np.ndarray]) -> str:
-    """SHA-256 over (name, dtype, shape, C-order bytes) in :data:`PARAM_NAMES` order."""
+def arrays_hash(arrays: dict[str, np.ndarray], names: tuple[str, ...] = PARAM_NAMES) -> str:
+    """SHA-256 over (name, dtype, shape, C-order bytes) in ``names`` order (:data:`PARAM_NAMES`; an
+    older format's names for its own hash)."""
     h = hashlib.sha256()
-    for n in PARAM_NAMES:
+    for n in names:
         a = np.ascontiguousarray(arrays[n])
         h.update(n.encode())
         h.update(str(a.dtype).encode())
@@ -409,8 +410,8 @@ def upgrade_bundle(path: str | Path, dtype: str | tuple | None = None) -> Path:
     """Rewrite a format-version-1 or -2 bundle as the current version in place: its arrays verified
     against its old content hash, then what the newer formats add, each neutral so that the
     controller it was trained for is unchanged: a version-1 bundle gets the neutral context map; a
-    version-2 map gets the 8th centre coordinate (``context.halton_column``: the centres the
-    8-feature neutral map has) and a zero affine part ``ctx.linear`` (D11). The step functions are
+    version-2 map gets the 8th centre coordinate (the neutral 8-feature map's, whose first 7
+    columns are the 7-feature map's) and a zero affine part ``ctx.linear`` (D11). The step functions are
     re-serialized."""
     path = Path(path)
     jax.config.update("jax_enable_x64", True)  # the arrays are float64: without it they were rounded to float32
@@ -420,20 +421,15 @@ def upgrade_bundle(path: str | Path, dtype: str | tuple | None = None) -> Path:
         raise BundleError(f"{path}: format_version {v!r}: only version-1 and -2 bundles are upgraded")
     with np.load(path / "params.npz", allow_pickle=False) as z:
         arrays = {k: np.asarray(z[k]) for k in z.files}
-    h = hashlib.sha256()
-    for n in _NAMES_OF_VERSION[v]:  # the old format's arrays, in their order
-        a = np.ascontiguousarray(arrays[n])
-        h.update(n.encode()), h.update(str(a.dtype).encode()), h.update(repr(tuple(a.shape)).encode()), h.update(a.tobytes())
-    if h.hexdigest() != man["content_sha256"]:
+    if arrays_hash(arrays, _NAMES_OF_VERSION[v]) != man["content_sha256"]:
         raise BundleError(f"{path}: content hash mismatch: the version-{v} arrays are not the ones the manifest names")
     cfg = config_from_dict(man["config"])
     neutral = param_arrays(ctl.init_params(cfg, jnp.float64))
     if v == 1:
         arrays.update({n: neutral[n] for n in PARAM_NAMES if n.startswith("ctx.")})
-    else:
+    else:  # the neutral map's centres extend the 7-feature ones (the same Halton set, one more column)
         c = arrays["ctx.centres"]
-        j = c.shape[1]
-        arrays["ctx.centres"] = np.concatenate([c, context.halton_column(c.shape[0], j)[:, None]], axis=1)
+        arrays["ctx.centres"] = np.concatenate([c, neutral["ctx.centres"][:, c.shape[1]:]], axis=1)
         arrays["ctx.linear"] = neutral["ctx.linear"]
     params = params_from_arrays(arrays, jnp.float64)
     dtypes = dtype or tuple(man.get("functions", {})) or man.get("dtype", "float64")

@@ -85,11 +85,7 @@ def test_an_older_bundle_is_refused_with_the_upgrade_command_and_upgrades_to_the
         old["ctx.centres"] = old["ctx.centres"][:, :7]  # the 7-feature map
     old["rbf.weights"] = old["rbf.weights"] + 1.0 / 3.0  # float64 values a float32 round trip would change
     np.savez(bundle / "params.npz", **old)
-    h = __import__("hashlib").sha256()
-    for n in names:
-        a = np.ascontiguousarray(old[n])
-        h.update(n.encode()), h.update(str(a.dtype).encode()), h.update(repr(tuple(a.shape)).encode()), h.update(a.tobytes())
-    man.update(format_version=version, content_sha256=h.hexdigest(), functions={},
+    man.update(format_version=version, content_sha256=export.arrays_hash(old, names), functions={},
                arrays={k: {"shape": list(old[k].shape), "dtype": str(old[k].dtype)} for k in old})
     (bundle / "manifest.json").write_text(json.dumps(man))
     with pytest.raises(export.BundleError, match=rf"format_version {version} is not supported .*upgrade"):

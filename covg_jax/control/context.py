@@ -83,17 +83,13 @@ def default_params(num_centres: int = 32, width: float = 0.5, dtype=None) -> Con
     """The neutral map (weights, bias and linear part 0: the hand-tuned controller) with
     ``num_centres`` centres on a Halton set over [0, 1]^8 (a grid would need g^8 centres) and all
     widths ``width``. The Halton set's first 7 columns are the 7-feature map's (format-2 bundles
-    upgrade by adding the 8th, ``halton_column``)."""
+    upgrade by adding the 8th)."""
     dt = dtype or jnp.zeros(()).dtype
     c = _halton(num_centres, len(FEATURES))
     return ContextParams(centres=jnp.asarray(c, dt), log_widths=jnp.full((num_centres,), np.log(width), dt),
                          weights=jnp.zeros((num_centres, len(SCHEDULES)), dt), bias=jnp.zeros((len(SCHEDULES),), dt),
                          linear=jnp.zeros((len(FEATURES), len(SCHEDULES)), dt))
 
-
-def halton_column(num_centres: int, j: int) -> np.ndarray:
-    """Column ``j`` of the default centres (``default_params``) alone."""
-    return _halton(num_centres, j + 1)[:, j]
 
 
 def features(margins: Array, goal_distance: Array, have_goal: Array, corridor_margin: Array, rms_error_px: Array,
@@ -167,5 +163,5 @@ def gated(values: dict, base: ContextParams, feature: str = "m_motion") -> Conte
     return out.replace(linear=jnp.asarray(lin, base.linear.dtype))
 
 
-__all__ = ["gated", "FEATURES", "SCHEDULES", "RANGES", "ContextParams", "Schedule", "default_params", "features", "outputs", "halton_column",
-           "schedule", "neutral", "bias_for", "constant"]
+__all__ = ["FEATURES", "SCHEDULES", "RANGES", "ContextParams", "Schedule", "default_params", "features", "outputs",
+           "schedule", "neutral", "bias_for", "constant", "gated"]

@@ -275,11 +275,15 @@ def prepare(
     )
     Z = est.Z
 
-    # D11: the plant's motion against its command, low-passed (the context map's m_motion)
-    a_mot = min(dt / c.adp.context.motion_tau_s, 1.0)
-    r_mot = jax.lax.stop_gradient(motion_residual(cstate.state_prev, cstate.u_last, x, dt, limits))
-    mot = jnp.where(cstate.has_prev & state_ok & jnp.isfinite(r_mot), (1.0 - a_mot) * cstate.motion_residual + a_mot * r_mot,
-                    cstate.motion_residual)
+    # D11: the plant's motion against its command, low-passed (the context map's m_motion; only
+    # where a context map reads it: the goal-directed guidance with the map enabled)
+    if c.guidance.mode == "goal" and c.adp.context.enabled:
+        a_mot = min(dt / c.adp.context.motion_tau_s, 1.0)
+        r_mot = jax.lax.stop_gradient(motion_residual(cstate.state_prev, cstate.u_last, x, dt, limits))
+        mot = jnp.where(cstate.has_prev & state_ok & jnp.isfinite(r_mot), (1.0 - a_mot) * cstate.motion_residual + a_mot * r_mot,
+                        cstate.motion_residual)
+    else:
+        mot = cstate.motion_residual
 
     # 3. margins and risk factor
     A0 = kin.feature_jacobian(K, x, geom, s, Z)
