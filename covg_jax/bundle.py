@@ -439,10 +439,23 @@ def upgrade_bundle(path: str | Path, dtype: str | tuple | None = None) -> Path:
     return write_bundle(path, cfg, params, dtypes, with_function=bool(man.get("functions")), source=src)
 
 
-if __name__ == "__main__":  # python -m covg_jax.bundle upgrade BUNDLE [BUNDLE ...]
+def refresh_functions(path: str | Path) -> Path:
+    """Re-serialize the step functions of a current-format bundle in place, its arrays verified
+    (:func:`load_bundle`) and kept bit for bit: for a bundle written before the controller
+    state's layout changed (the serialized step's flat signature is the state's leaves; 2026-12-24:
+    the carried eigendecomposition of the critic, ``ControllerState.critic_eig``)."""
+    path = Path(path)
+    jax.config.update("jax_enable_x64", True)
+    man, cfg, params = load_bundle(path, jnp.float64)
+    dtypes = tuple(man.get("functions", {})) or man.get("dtype", "float64")
+    return write_bundle(path, cfg, params, dtypes, with_function=bool(man.get("functions")), source=dict(man.get("source", {})))
+
+
+if __name__ == "__main__":  # python -m covg_jax.bundle upgrade|refresh BUNDLE [BUNDLE ...]
     import sys
 
-    if len(sys.argv) < 3 or sys.argv[1] != "upgrade":
-        sys.exit("usage: python -m covg_jax.bundle upgrade BUNDLE [BUNDLE ...]")
+    if len(sys.argv) < 3 or sys.argv[1] not in ("upgrade", "refresh"):
+        sys.exit("usage: python -m covg_jax.bundle upgrade|refresh BUNDLE [BUNDLE ...]\n"
+                 "  upgrade: a format-1 or -2 bundle to the current format; refresh: re-serialize a current bundle's step functions")
     for b in sys.argv[2:]:
-        print(f"upgraded {upgrade_bundle(b)}")
+        print(f"upgraded {upgrade_bundle(b)}" if sys.argv[1] == "upgrade" else f"refreshed {refresh_functions(b)}")

@@ -368,6 +368,29 @@ def test_td_update_vmaps_over_critics():
         np.testing.assert_allclose(np.asarray(out.L_risk[i]), np.asarray(ref.L_risk), atol=1e-12)
 
 
+def test_td_update_on_carried_eigenpairs_equals_its_own():
+    """td_update given the critic's eigendecomposition (what the controller state carries) takes
+    the step it takes with its own eigh, to round-off; its info describes the new critic."""
+    from covg_jax.control.adp import critic_eig, p_pair_from_eig, update_eig
+
+    c = CriticParams(jnp.asarray(rand_sym(8, 0.3)), jnp.asarray(rand_sym(8, 0.2)) + 0.5 * jnp.eye(8))
+    e = jnp.asarray(RNG.normal(size=8) * 40)
+    args = (e, 0.3, 25.0, 0.7 * e, 0.6)
+    ref, d_ref, info_ref = td_update(c, *args)
+    out, d, info = td_update(c, *args, eig=critic_eig(c))
+    np.testing.assert_allclose(float(d), float(d_ref), rtol=1e-12)
+    for a, b in ((out.L_risk, ref.L_risk), (out.L_safe, ref.L_safe)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
+    P_r, P_s = p_pair_from_eig(out, update_eig(info))
+    np.testing.assert_allclose(np.asarray(P_r), np.asarray(p_risk(out)), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(P_s), np.asarray(p_safe(out)), rtol=1e-12, atol=1e-12)
+    # derivatives through the carried pairs are those through expm (Daleckii-Krein), finite at P = I
+    c0 = init_critic(8, 1.0)
+    g_eig = jax.grad(lambda L: jnp.sum(p_pair_from_eig(c0.replace(L_safe=L), critic_eig(c0))[1] * jnp.arange(64.0).reshape(8, 8)))(c0.L_safe)
+    g_ref = jax.grad(lambda L: jnp.sum(p_safe(c0.replace(L_safe=L)) * jnp.arange(64.0).reshape(8, 8)))(c0.L_safe)
+    np.testing.assert_allclose(np.asarray(g_eig), np.asarray(g_ref), rtol=1e-12, atol=1e-12)
+
+
 def test_float32_td_update_and_margins():
     f32 = jnp.float32
     c = init_critic(8, dtype=f32)

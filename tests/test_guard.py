@@ -482,3 +482,14 @@ def test_guard_interventions_do_not_recompile(rig, use_function):
     assert oc.status.ok
     jitted = oc._call if use_function else oc._jit_step
     assert jitted._cache_size() == 1
+
+
+def test_serialized_step_of_another_state_layout_is_refused():
+    """A bundle's serialized step exported before the controller state's layout changed (it takes
+    other leaves) is refused when the controller is built, naming the command that refreshes it."""
+    from covg_jax.bundle import BundleError
+
+    jax.config.update("jax_enable_x64", True)
+    old = jax.export.export(jax.jit(lambda a, b: (a + b,)))(jax.ShapeDtypeStruct((2,), jnp.float64), jax.ShapeDtypeStruct((2,), jnp.float64))
+    with pytest.raises(BundleError, match=r"takes 2 inputs, this library's step \d+ .*covg_jax.bundle refresh"):
+        export.OnlineController(CFG, ctl.init_params(CFG, jnp.float64), dtype=jnp.float64, exported=old)

@@ -29,9 +29,38 @@ def _random_context(key, scene):
     return qp_problems.random_context(CFG, key, scene, DT)
 
 
+_ASSEMBLE = """
+import sys
+import jax
+import numpy as np
+jax.config.update("jax_enable_x64", True)
+from covg_jax.config import replace, resolve_config
+from covg_jax.studies import qp_problems
+cfg = replace(resolve_config("paper_sim"), **{"lidar.num_beams": 91})
+p = qp_problems.random_mpc_problems(cfg, int(sys.argv[2]), 7, jax.numpy.float64)
+np.savez(sys.argv[1], H=p.H, f=p.f, C=p.C, d=p.d)
+"""
+
+
 @functools.lru_cache(maxsize=1)
 def assembled_problems(n=1000):
-    return qp_problems.random_mpc_problems(CFG, n, 7, DT)
+    """The 1000 problems, assembled in a fresh process. Three times (2026-12-23 twice, the CI run
+    of 2026-12-24 once) a worker of the two-worker suite that had run many test modules before
+    produced 999 of 1000 non-finite Hessians here, or numpy's eigvalsh failed on them, while the
+    same program in a process of its own gave finite ones every time: not the assembly (whose
+    only LAPACK call is one unbatched eigh of the initial critic, shared by all 1000) but the
+    state a long-lived worker had reached. The agreement with Clarabel is what this test checks;
+    the assembly in a long-lived process is exercised by every closed-loop test."""
+    import subprocess
+    import sys
+    import tempfile
+    from types import SimpleNamespace
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = f"{tmp}/problems.npz"
+        subprocess.run([sys.executable, "-c", _ASSEMBLE, out, str(n)], check=True, timeout=600)
+        with np.load(out) as z:
+            return SimpleNamespace(**{k: jnp.asarray(z[k]) for k in ("H", "f", "C", "d")})
 
 
 def _reference(H, f, C, d):
@@ -87,7 +116,7 @@ def test_gradient_through_qp_matches_finite_differences():
 
     def first_input(weights, L_safe):
         p = params.replace(rbf=params.rbf.replace(weights=weights))
-        c = cs.replace(critic=cs.critic.replace(L_safe=L_safe))
+        c = ctl.with_critic(cs, cs.critic.replace(L_safe=L_safe))
         _, _, info = ctl.step(tight, p, c, obs, scene.s_star, scene.Z_star)
         return info.plan[0, 0] + 0.5 * info.plan[0, 1] + 0.2 * info.plan[1, 2] + jnp.sum(info.plan[-1] ** 2)
 
@@ -167,3 +196,17 @@ def test_bad_observations_fall_back_to_safe_inputs():
     moved = np.asarray(kin.integrate(cs.state_prev, u_last, dt, LIM)) - np.asarray(cs.state_prev)
     per = np.array([np.hypot(moved[0], moved[1]), moved[2], moved[3], moved[4]]) / rate
     np.testing.assert_allclose(float(cs1.motion_residual), dt / tau * np.sqrt(np.mean(per ** 2)), rtol=1e-9)
+    # the carried eigendecomposition of the critic (one eigh per step, the TD clamp's): after
+    # learning steps it still describes the state's critic, and a state whose eigenpairs are
+    # recomputed from scratch (ctl.with_critic) gives the same step to round-off
+    c = cs.replace(has_prev=jnp.asarray(True))
+    for _ in range(3):
+        _, c, info = step(c, obs)
+    L = np.stack([np.asarray(c.critic.L_risk), np.asarray(c.critic.L_safe)])
+    w, V = np.asarray(c.critic_eig.log_eigs), np.asarray(c.critic_eig.eigvecs)
+    assert np.abs(L - cs.critic.L_risk).max() > 1e-8  # TD moved the critic
+    np.testing.assert_allclose(np.einsum("bij,bj,bkj->bik", V, w, V), 0.5 * (L + np.swapaxes(L, 1, 2)), rtol=0, atol=1e-12)
+    u_carried, c_carried, _ = step(c, obs)
+    u_fresh, c_fresh, _ = step(ctl.with_critic(c, c.critic), obs)
+    np.testing.assert_allclose(np.asarray(u_carried), np.asarray(u_fresh), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(c_carried.critic.L_risk), np.asarray(c_fresh.critic.L_risk), rtol=0, atol=1e-12)

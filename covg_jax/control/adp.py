@@ -38,6 +38,10 @@ __all__ = [
     "p_risk",
     "p_safe",
     "p_track",
+    "CriticEig",
+    "critic_eig",
+    "p_pair_from_eig",
+    "update_eig",
     "value",
     "td_error",
     "TDSettings",
@@ -271,18 +275,58 @@ def p_pair(critic: CriticParams) -> tuple[jax.Array, jax.Array]:
     return P[0], P[1]
 
 
+@struct.dataclass
+class CriticEig:
+    """The eigendecomposition ``sym(L_X) = V_X diag(w_X) V_X^T`` of a critic's two logs, stacked
+    ``(risk, safe)``: ``log_eigs`` (2, n) ascending, ``eigvecs`` (2, n, n). It is all that
+    ``P = expm(L)`` (eq. 46) and the TD step's gradient need, so the controller state carries it
+    beside the critic (:func:`covg_jax.control.controller.with_critic` keeps the two together) and
+    a step runs one ``eigh``, the TD step's clamp, instead of recomputing it (docs/controller.md)."""
+
+    log_eigs: jax.Array
+    eigvecs: jax.Array
+
+
+def critic_eig(critic: CriticParams) -> CriticEig:
+    """:class:`CriticEig` of ``critic`` (one batched ``eigh`` of both logs). Data, not a function
+    to differentiate: the gradient is stopped here (``eigh``'s derivative is NaN at repeated
+    eigenvalues, P = I among them); derivatives w.r.t. the critic flow through
+    :func:`p_pair_from_eig`'s Daleckii-Krein rule instead."""
+    L = jax.lax.stop_gradient(jnp.stack([critic.L_risk, critic.L_safe]))
+    w, V = jnp.linalg.eigh(sym(L))
+    return CriticEig(log_eigs=w, eigvecs=V)
+
+
+def p_pair_from_eig(critic: CriticParams, eig: CriticEig) -> tuple[jax.Array, jax.Array]:
+    """``(P_risk, P_safe)`` of ``critic`` from its eigendecomposition ``eig`` (which must describe
+    ``critic`` to round-off): the values of :func:`p_pair` without an ``eigh``; derivatives w.r.t.
+    ``critic`` are :func:`p_pair`'s (the Daleckii-Krein rule on ``eig``)."""
+    P = expm_sym_eig(jnp.stack([critic.L_risk, critic.L_safe]), eig.log_eigs, eig.eigvecs)
+    return P[0], P[1]
+
+
 def p_pair_from_update(critic: CriticParams, info: "TDInfo") -> tuple[jax.Array, jax.Array]:
     """``(P_risk, P_safe)`` of ``critic``, the critic :func:`td_update` returned with ``info``
     (or one that equals it to round-off), from the update's eigendecomposition: the same values as
     :func:`p_pair` without a second ``eigh``; derivatives w.r.t. ``critic`` as :func:`p_pair`'s."""
-    P = expm_sym_eig(jnp.stack([critic.L_risk, critic.L_safe]), info.log_eigs, info.eigvecs)
-    return P[0], P[1]
+    return p_pair_from_eig(critic, update_eig(info))
+
+
+def update_eig(info: "TDInfo") -> CriticEig:
+    """The eigendecomposition of the critic :func:`td_update` returned with ``info``."""
+    return CriticEig(log_eigs=info.log_eigs, eigvecs=info.eigvecs)
 
 
 def value(critic: CriticParams, e, kappa) -> jax.Array:
     """Quadratic critic ``V(e, kappa) = e^T P_track(kappa) e`` (eq. 45)."""
     e = jnp.asarray(e)
     return e @ p_track(critic, kappa) @ e
+
+
+def _value_of_pair(P_pair, e, kappa) -> jax.Array:
+    """``e^T ((1 - kappa) P_risk + kappa P_safe) e`` for ``P_pair = (P_risk, P_safe)`` (eq. 45-46)."""
+    P_r, P_s = P_pair
+    return e @ ((1.0 - kappa) * P_r + kappa * P_s) @ e
 
 
 def td_error(critic: CriticParams, e, kappa, cost, e_next, kappa_next, gamma) -> jax.Array:
@@ -362,12 +406,14 @@ class Transition:
     kappa_next: jax.Array
 
 
-def _normalised_delta(critic, e, kappa, cost, e_next, kappa_next, gamma, e_scale):
-    """``delta / e_scale^2`` computed on ``e / e_scale`` and ``cost / e_scale^2`` (target stopped)."""
+def _normalised_delta(critic, e, kappa, cost, e_next, kappa_next, gamma, e_scale, P_pair=None):
+    """``delta / e_scale^2`` computed on ``e / e_scale`` and ``cost / e_scale^2`` (target stopped);
+    ``P_pair``: the critic's ``(P_risk, P_safe)`` where the caller has them (no ``eigh``)."""
     en = e / e_scale
     en_next = e_next / e_scale
-    target = cost / e_scale**2 + gamma * value(critic, en_next, kappa_next)
-    return jax.lax.stop_gradient(target) - value(critic, en, kappa)
+    v = (lambda x, k: value(critic, x, k)) if P_pair is None else (lambda x, k: _value_of_pair(P_pair, x, k))
+    target = cost / e_scale**2 + gamma * v(en_next, kappa_next)
+    return jax.lax.stop_gradient(target) - v(en, kappa)
 
 
 def _safe_fro(*mats):
@@ -378,7 +424,8 @@ def _safe_fro(*mats):
     return scale * jnp.sqrt(ss)
 
 
-def td_update(critic: CriticParams, e, kappa, cost, e_next, kappa_next, settings: TDSettings = TDSettings()):
+def td_update(critic: CriticParams, e, kappa, cost, e_next, kappa_next, settings: TDSettings = TDSettings(),
+              eig: CriticEig | None = None):
     """Online semi-gradient TD step on the SPD manifold, log-Euclidean metric (Sec. III-D, eq. 47).
 
     With ``e~ = e / e_scale``, ``c~ = cost / e_scale^2`` and the normalised TD error
@@ -397,14 +444,21 @@ def td_update(critic: CriticParams, e, kappa, cost, e_next, kappa_next, settings
 
     If ``d`` or the gradient is non-finite (nan / inf inputs) no step is taken
     (``info.skipped``). ``kappa`` is clipped to ``[0, 1]``. Returns ``(critic', delta, info)``
-    where ``delta`` is the raw eq. 47 TD error at the *old* critic.
+    where ``delta`` is the raw eq. 47 TD error at the *old* critic. ``eig``: the old critic's
+    eigendecomposition (:class:`CriticEig`) where the caller carries it (the controller state):
+    the values, the TD error and the gradient then need no ``eigh``, and the step runs one, the
+    clamp's; without it, one more is computed here (the same numbers to round-off).
     """
     s = settings
     kappa = jnp.clip(kappa, 0.0, 1.0)
     kappa_next = jnp.clip(kappa_next, 0.0, 1.0)
-    delta_raw = td_error(critic, e, kappa, cost, e_next, kappa_next, s.gamma)
-    d = _normalised_delta(critic, e, kappa, cost, e_next, kappa_next, s.gamma, s.e_scale)
-    grad_v = jax.grad(lambda c: value(c, e / s.e_scale, kappa))(critic)
+    eig = critic_eig(critic) if eig is None else eig
+    P_pair = p_pair_from_eig(critic, eig)
+    delta_raw = cost + s.gamma * _value_of_pair(P_pair, e_next, kappa_next) - _value_of_pair(P_pair, e, kappa)
+    d = _normalised_delta(critic, e, kappa, cost, e_next, kappa_next, s.gamma, s.e_scale, P_pair)
+    # dV/dL through P = expm_sym_eig(L; w, V): the Daleckii-Krein rule on the carried eigenpairs,
+    # the same gradient as through expm_sym (which would run its own eigh)
+    grad_v = jax.grad(lambda c: _value_of_pair(p_pair_from_eig(c, eig), e / s.e_scale, kappa))(critic)
     g_r, g_s = sym(grad_v.L_risk), sym(grad_v.L_safe)
     ok = jnp.isfinite(d) & jnp.all(jnp.isfinite(g_r)) & jnp.all(jnp.isfinite(g_s))
     d_used = jnp.where(ok, jnp.clip(d, -s.delta_clip, s.delta_clip), 0.0)

@@ -88,6 +88,7 @@ class ControllerState:
     guide_choice: Array  # the guidance's last chosen world heading (hysteresis, guidance.py)
     goal_v: Array  # (2,) low-pass world velocity of the virtual goal (moving targets)
     motion_residual: Array  # low-passed odometry-vs-command motion residual (D11, ``motion_residual``)
+    critic_eig: adp.CriticEig  # eigendecomposition of ``critic`` (carried: one eigh per step; ``with_critic``)
 
 
 @struct.dataclass
@@ -149,7 +150,15 @@ def init_state(cfg: Config, params: ControllerParams, obs: Observation | None = 
         guide_choice=jnp.zeros((), dtype),
         goal_v=jnp.zeros(2, dtype),
         motion_residual=jnp.zeros((), dtype),
+        critic_eig=adp.critic_eig(params.critic),
     )
+
+
+def with_critic(cstate: ControllerState, critic: adp.CriticParams) -> ControllerState:
+    """``cstate`` with its critic replaced by ``critic`` and the carried eigendecomposition
+    recomputed to match: the one way to swap a state's critic (a bare ``replace(critic=...)``
+    would leave the step's ``P`` that of the old critic)."""
+    return cstate.replace(critic=critic, critic_eig=adp.critic_eig(critic))
 
 
 def motion_residual(state_prev: Array, u_last: Array, x: Array, dt: float, limits: kin.Limits) -> Array:
@@ -220,6 +229,7 @@ class Prepared:
     goal_v: Array
     schedule: context.Schedule
     motion_residual: Array
+    critic_eig: adp.CriticEig
 
 
 def schedule_array(sc: context.Schedule) -> Array:
@@ -302,13 +312,17 @@ def prepare(
     # repeated eigenvalues, e.g. P = I, are NaN).
     sg = jax.lax.stop_gradient
     critic_sg = sg(cstate.critic)
-    critic_new, td_delta, td_info = adp.td_update(critic_sg, sg(cstate.e_prev), sg(cstate.kappa_prev), sg(cstate.cost_prev), sg(e), sg(kappa), tds)
+    eig_sg = jax.tree_util.tree_map(sg, cstate.critic_eig)
+    critic_new, td_delta, td_info = adp.td_update(critic_sg, sg(cstate.e_prev), sg(cstate.kappa_prev), sg(cstate.cost_prev), sg(e), sg(kappa), tds,
+                                                  eig=eig_sg)
     increment = jax.tree_util.tree_map(lambda a, b: jnp.where(learn, a - b, 0.0), critic_new, critic_sg)
     critic = jax.tree_util.tree_map(lambda a, d: a + d, cstate.critic, increment)
-    # P_track (eq. 46) of the updated critic from the TD step's own eigendecomposition (no second
-    # eigh); without a step, of the critic as it was (whose eigh the TD step's value already needs)
-    P_new, P_old = adp.p_pair_from_update(critic, td_info), adp.p_pair(cstate.critic)
+    # P_track (eq. 46) of the updated critic from the TD step's own eigendecomposition, the one
+    # eigh of the step; without a step, of the critic as it was, from the eigendecomposition the
+    # state carries (no eigh at all)
+    P_new, P_old = adp.p_pair_from_update(critic, td_info), adp.p_pair_from_eig(cstate.critic, cstate.critic_eig)
     P_r, P_s = (jnp.where(learn, a, b) for a, b in zip(P_new, P_old))
+    critic_eig = jax.tree_util.tree_map(lambda a, b: jnp.where(learn, a, b), adp.update_eig(td_info), eig_sg)
     kap = kappa if c.adp.enabled else jnp.ones((), dtype)
     P_track = (1.0 - kap) * P_r + kap * P_s
 
@@ -380,7 +394,7 @@ def prepare(
         x=x, s=s, visible=visible, any_visible=any_visible, state_ok=state_ok, finite_px=finite_px, lidar_bad=lidar_bad,
         depth=est, A0=A0, clearance=clr, margins=m, kappa=kappa, e=e, critic=critic, td_delta=td_delta, guidance=g,
         U_bar=U_bar, problem=prob, goal=gest, guide=gd, goal_xy=jnp.where(use_goal, g_xy, jnp.nan), goal_v=goal_v,
-        schedule=sched, motion_residual=mot,
+        schedule=sched, motion_residual=mot, critic_eig=critic_eig,
     )
 
 
@@ -475,6 +489,7 @@ def step(
         guide_choice=pre.guide.choice,
         goal_v=pre.goal_v,
         motion_residual=pre.motion_residual,
+        critic_eig=pre.critic_eig,
     )
     info = StepInfo(
         qp_status=sol.status,

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from covg_jax.bundle import flat_step, load_bundle, load_function, read_manifest
+from covg_jax.bundle import BundleError, flat_step, load_bundle, load_function, read_manifest
 from covg_jax.config import Config
 from covg_jax.control import adp, controller as ctl
 from covg_jax.deploy import guard
@@ -126,7 +126,11 @@ class OnlineController:
 
             self._step = run
         else:
-            _, _, (tp, tcs, to, n_p, n_c, n_o) = flat_step(cfg, self.dtype)
+            _, avals, (tp, tcs, to, n_p, n_c, n_o) = flat_step(cfg, self.dtype)
+            if len(exported.in_avals) != len(avals):  # a function serialized by another state layout
+                raise BundleError(f"the bundle's serialized step takes {len(exported.in_avals)} inputs, this library's "
+                                  f"step {len(avals)} (its controller state changed since the bundle was written): "
+                                  "re-serialize it with `python -m covg_jax.bundle refresh BUNDLE`")
             self._treedefs = (tcs, n_c)
             call = self._call = jax.jit(exported.call)
             # every argument as a host numpy array: the jitted exported call keys its cache on the
@@ -280,7 +284,7 @@ class OnlineController:
         elif drop_transition or not sample_ok:
             self.state = self.state.replace(has_prev=np.asarray(False))
         learned = bool(self._learns and bool(self.state.has_prev))
-        prev_critic = self.state.critic
+        prev_critic, prev_eig = self.state.critic, self.state.critic_eig
         u_core, new_state, info = self._step(self.params, self.state, obs, self.s_star, self.Z_star)
         self.last_info = info
         flags = int(info["flags"])
@@ -290,7 +294,7 @@ class OnlineController:
         if not np.all(np.isfinite(u_core)):
             reasons.append("controller_output_nonfinite")
         if learned and not guard.critic_ok(np.asarray(new_state.critic.L_risk), np.asarray(new_state.critic.L_safe), g):
-            new_state = new_state.replace(critic=prev_critic)
+            new_state = new_state.replace(critic=prev_critic, critic_eig=prev_eig)
             reasons.append("td_rejected")
             learned = False
         if seen:

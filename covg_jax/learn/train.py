@@ -401,8 +401,9 @@ def sample_slots(buffer: Slot, key: Array, n: int) -> Slot:
 
 def with_critic(slots: Slot, critic: adp.CriticParams) -> Slot:
     n = slots.x.shape[0]
-    c = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), critic)
-    return slots.replace(cstate=slots.cstate.replace(critic=c))
+    # the carried eigendecomposition with it (ctl.with_critic): the step's P is that of ``critic``
+    c, eig = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), (critic, adp.critic_eig(critic)))
+    return slots.replace(cstate=slots.cstate.replace(critic=c, critic_eig=eig))
 
 
 def run_windows(cfg: Config, tc: TrainConfig, params, slots: Slot, key: Array, steps: int, batch: int, mesh=None):
