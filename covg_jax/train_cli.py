@@ -79,7 +79,9 @@ def load_es_file(path, sets=None):
     """``(ESConfig, [Distribution], raw)`` from an ES training file: ``families`` (names or paths of
     evaluation families, whose held-out seeds are replaced by the ES's training seeds), ``overrides``
     (dotted keys applied to every family config, strict) and ``es`` (``learn.es.ESConfig``, strict);
-    ``sets`` (``--set KEY=VALUE`` strings) are applied after the file's ``overrides``."""
+    ``sets`` (``--set KEY=VALUE`` strings) are applied after the file's ``overrides``; a key under
+    ``es.`` sets that field of the ``es`` section instead (``--set es.seed=43000``: a second
+    training run from another seed, the same strict checks)."""
     from covg_jax.config import ConfigError, build_dataclass, read_yaml_file, replace
     from covg_jax.learn import es
     from covg_jax.studies import evaluate as ev
@@ -96,10 +98,13 @@ def load_es_file(path, sets=None):
         raise ConfigError("overrides", ov, "a mapping of dotted config keys to values")
     from covg_jax.config import parse_sets
 
+    es_raw = dict(raw.get("es") or {})
     if sets:
-        ov = {**ov, **parse_sets(sets)}
-        raw = dict(raw, set=list(sets))
-    esc = build_dataclass(es.ESConfig, raw["es"] or {}, "es")
+        parsed = parse_sets(sets)
+        es_raw.update({k[3:]: v for k, v in parsed.items() if k.startswith("es.")})
+        ov = {**ov, **{k: v for k, v in parsed.items() if not k.startswith("es.")}}
+        raw = dict(raw, set=list(sets), es=es_raw)
+    esc = build_dataclass(es.ESConfig, es_raw, "es")
     dists = []
     for name in fams:
         fam = ev.load_family(name)
@@ -177,7 +182,7 @@ def register(subparsers) -> None:
     from covg_jax import distributed as dist
     from covg_jax.config import add_set_argument
 
-    add_set_argument(t, "a value of the training runs' covg config", "; applied after the file's overrides")
+    add_set_argument(t, "a value of the training runs' covg config", "; applied after the file's overrides; in an ES file, keys under es. set its es section (--set es.seed=43000)")
 
     dist.add_arguments(t)
     t.set_defaults(func=_cmd_train)

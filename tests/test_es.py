@@ -176,3 +176,21 @@ def test_every_shipped_es_training_file_loads(name):
     assert dists and esc.population % 2 == 0
     seeds = {esc.seed + 1000 * g + i for g in range(esc.generations) for i in range(len(dists))}
     assert not seeds & {esc.val_seed + i for i in range(len(dists))}  # training and validation scenes disjoint
+
+
+def test_set_reaches_the_es_section_strictly():
+    """``covg train FILE --set es.seed=...`` sets a field of the ``es`` section (a second seed from
+    the shipped file); other keys go to the family configs; a bad es key or value is refused."""
+    from pathlib import Path
+
+    from covg_jax import train_cli
+    from covg_jax.config import ConfigError
+
+    path = Path(es.__file__).resolve().parent.parent / "configs" / "train_es_motion.yaml"
+    esc, dists, raw = train_cli.load_es_file(path, ["es.seed=43000", "es.what=constant", "sim.steps=300"])
+    assert esc.seed == 43000 and esc.what == "constant" and raw["es"]["seed"] == 43000
+    assert all(d.cfg.sim.steps == 300 for d in dists)
+    with pytest.raises(ConfigError, match="es.seeed"):
+        train_cli.load_es_file(path, ["es.seeed=1"])
+    with pytest.raises(ConfigError, match="es.what"):
+        train_cli.load_es_file(path, ["es.what=everything"])
