@@ -432,11 +432,17 @@ def upgrade_bundle(path: str | Path, dtype: str | tuple | None = None) -> Path:
         arrays["ctx.centres"] = np.concatenate([c, neutral["ctx.centres"][:, c.shape[1]:]], axis=1)
         arrays["ctx.linear"] = neutral["ctx.linear"]
     params = params_from_arrays(arrays, jnp.float64)
-    dtypes = dtype or tuple(man.get("functions", {})) or man.get("dtype", "float64")
     src = dict(man.get("source", {}))
     before = src.get("upgraded_from_format", [])
     src["upgraded_from_format"] = (before if isinstance(before, list) else [before]) + [v]
-    return write_bundle(path, cfg, params, dtypes, with_function=bool(man.get("functions")), source=src)
+    return _rewrite(path, man, cfg, params, src, dtype)
+
+
+def _rewrite(path: Path, man: dict, cfg: Config, params: ctl.ControllerParams, source: dict, dtype=None) -> Path:
+    """``path`` written again with ``params``, the manifest's dtypes (or ``dtype``) and its step
+    functions re-serialized if it had any."""
+    dtypes = dtype or tuple(man.get("functions", {})) or man.get("dtype", "float64")
+    return write_bundle(path, cfg, params, dtypes, with_function=bool(man.get("functions")), source=source)
 
 
 def refresh_functions(path: str | Path) -> Path:
@@ -447,8 +453,7 @@ def refresh_functions(path: str | Path) -> Path:
     path = Path(path)
     jax.config.update("jax_enable_x64", True)
     man, cfg, params = load_bundle(path, jnp.float64)
-    dtypes = tuple(man.get("functions", {})) or man.get("dtype", "float64")
-    return write_bundle(path, cfg, params, dtypes, with_function=bool(man.get("functions")), source=dict(man.get("source", {})))
+    return _rewrite(path, man, cfg, params, dict(man.get("source", {})))
 
 
 if __name__ == "__main__":  # python -m covg_jax.bundle upgrade|refresh BUNDLE [BUNDLE ...]

@@ -331,7 +331,12 @@ def _value_of_pair(P_pair, e, kappa) -> jax.Array:
 
 def td_error(critic: CriticParams, e, kappa, cost, e_next, kappa_next, gamma) -> jax.Array:
     """One-step TD error ``delta = c + gamma V(e', kappa') - V(e, kappa)`` (eq. 47), raw units."""
-    return cost + gamma * value(critic, e_next, kappa_next) - value(critic, e, kappa)
+    return _td_error_of_pair(p_pair(critic), e, kappa, cost, e_next, kappa_next, gamma)
+
+
+def _td_error_of_pair(P_pair, e, kappa, cost, e_next, kappa_next, gamma) -> jax.Array:
+    """:func:`td_error` for the critic's ``(P_risk, P_safe)``."""
+    return cost + gamma * _value_of_pair(P_pair, e_next, kappa_next) - _value_of_pair(P_pair, e, kappa)
 
 
 @struct.dataclass
@@ -406,14 +411,13 @@ class Transition:
     kappa_next: jax.Array
 
 
-def _normalised_delta(critic, e, kappa, cost, e_next, kappa_next, gamma, e_scale, P_pair=None):
-    """``delta / e_scale^2`` computed on ``e / e_scale`` and ``cost / e_scale^2`` (target stopped);
-    ``P_pair``: the critic's ``(P_risk, P_safe)`` where the caller has them (no ``eigh``)."""
+def _normalised_delta(P_pair, e, kappa, cost, e_next, kappa_next, gamma, e_scale):
+    """``delta / e_scale^2`` computed on ``e / e_scale`` and ``cost / e_scale^2`` (target stopped),
+    for the critic's ``P_pair = (P_risk, P_safe)``."""
     en = e / e_scale
     en_next = e_next / e_scale
-    v = (lambda x, k: value(critic, x, k)) if P_pair is None else (lambda x, k: _value_of_pair(P_pair, x, k))
-    target = cost / e_scale**2 + gamma * v(en_next, kappa_next)
-    return jax.lax.stop_gradient(target) - v(en, kappa)
+    target = cost / e_scale**2 + gamma * _value_of_pair(P_pair, en_next, kappa_next)
+    return jax.lax.stop_gradient(target) - _value_of_pair(P_pair, en, kappa)
 
 
 def _safe_fro(*mats):
@@ -454,8 +458,8 @@ def td_update(critic: CriticParams, e, kappa, cost, e_next, kappa_next, settings
     kappa_next = jnp.clip(kappa_next, 0.0, 1.0)
     eig = critic_eig(critic) if eig is None else eig
     P_pair = p_pair_from_eig(critic, eig)
-    delta_raw = cost + s.gamma * _value_of_pair(P_pair, e_next, kappa_next) - _value_of_pair(P_pair, e, kappa)
-    d = _normalised_delta(critic, e, kappa, cost, e_next, kappa_next, s.gamma, s.e_scale, P_pair)
+    delta_raw = _td_error_of_pair(P_pair, e, kappa, cost, e_next, kappa_next, s.gamma)
+    d = _normalised_delta(P_pair, e, kappa, cost, e_next, kappa_next, s.gamma, s.e_scale)
     # dV/dL through P = expm_sym_eig(L; w, V): the Daleckii-Krein rule on the carried eigenpairs,
     # the same gradient as through expm_sym (which would run its own eigh)
     grad_v = jax.grad(lambda c: _value_of_pair(p_pair_from_eig(c, eig), e / s.e_scale, kappa))(critic)
@@ -507,8 +511,9 @@ def td_loss(critic: CriticParams, batch: Transition, settings: TDSettings = TDSe
     """
     kappa = jnp.clip(batch.kappa, 0.0, 1.0)
     kappa_next = jnp.clip(batch.kappa_next, 0.0, 1.0)
+    P_pair = p_pair(critic)  # once for the batch
     d = jax.vmap(
-        lambda e, k, c, en, kn: _normalised_delta(critic, e, k, c, en, kn, settings.gamma, settings.e_scale)
+        lambda e, k, c, en, kn: _normalised_delta(P_pair, e, k, c, en, kn, settings.gamma, settings.e_scale)
     )(batch.e, kappa, batch.cost, batch.e_next, kappa_next)
     return jnp.mean(0.5 * d**2)
 

@@ -127,9 +127,10 @@ class OnlineController:
             self._step = run
         else:
             _, avals, (tp, tcs, to, n_p, n_c, n_o) = flat_step(cfg, self.dtype)
-            if len(exported.in_avals) != len(avals):  # a function serialized by another state layout
+            if [(tuple(a.shape), a.dtype) for a in exported.in_avals] != [(tuple(a.shape), a.dtype) for a in avals]:
+                # a function serialized for another layout of the controller state (or parameters)
                 raise BundleError(f"the bundle's serialized step takes {len(exported.in_avals)} inputs, this library's "
-                                  f"step {len(avals)} (its controller state changed since the bundle was written): "
+                                  f"step {len(avals)} of other shapes or dtypes (its controller state changed since the bundle was written): "
                                   "re-serialize it with `python -m covg_jax.bundle refresh BUNDLE`")
             self._treedefs = (tcs, n_c)
             call = self._call = jax.jit(exported.call)
