@@ -4,6 +4,15 @@ import os
 # one OpenBLAS thread before NumPy loads (covg_jax/__init__.py says why: jax-ml/jax#38056)
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+# The suite is compile-bound (docs/compile_cache.md "Where the suite's time goes"): XLA's CPU
+# backend without its new fusion emitters and with LLVM at -O0 compiles the closed-loop programs
+# ~3-4x faster and runs them somewhat slower, IEEE semantics unchanged (no fast-math). Measured on
+# test_goal_guidance + test_mpc in one process: 191 s -> 136 s wall, XLA compile 113 s -> 31 s.
+# Only the tests: the library and `covg` keep XLA's defaults. XLA_FLAGS set by the caller wins;
+# subprocesses the tests start inherit it.
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
