@@ -6,10 +6,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # The suite is compile-bound (docs/compile_cache.md "Where the suite's time goes"): XLA's CPU
 # backend without its new fusion emitters and with LLVM at -O0 compiles the closed-loop programs
-# ~3-4x faster and runs them somewhat slower, IEEE semantics unchanged (no fast-math). Measured on
-# test_goal_guidance + test_mpc in one process: 191 s -> 136 s wall, XLA compile 113 s -> 31 s.
-# Only the tests: the library and `covg` keep XLA's defaults. XLA_FLAGS set by the caller wins;
-# subprocesses the tests start inherit it.
+# ~3-4x faster and runs them slower, IEEE semantics unchanged (no fast-math). Fresh clone, 2 cores,
+# 2026-12-24: the suite 1092 s -> 460 s. Only the tests: the library and `covg` keep XLA's
+# defaults, and tests/test_xla_flags.py checks that a closed loop compiled with XLA's defaults
+# equals the suite's to float64 round-off. XLA_FLAGS set by the caller wins; subprocesses the
+# tests start inherit it.
 TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
 os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
 

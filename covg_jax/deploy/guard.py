@@ -253,8 +253,9 @@ def check_observation(cfg: Config, g: GuardSettings, pixels, gimbal, base_pose, 
                 reasons.append("lidar_no_returns")
             if lidar_ok and hit.any():
                 ang = beam_angles
-                px = L.offset_x + r * np.cos(ang)
-                py = r * np.sin(ang)
+                r_hit = np.where(hit, r, 0.0)  # no-return beams (+inf) masked below; inf * sin(0) would warn
+                px = L.offset_x + r_hit * np.cos(ang)
+                py = r_hit * np.sin(ang)
                 d = np.where(hit, np.hypot(px, py), np.inf)
                 j = int(np.argmin(d))
                 detail["nearest_m"] = float(d[j])
