@@ -10,9 +10,23 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 # 2026-12-24: the suite 1092 s -> 460 s. Only the tests: the library and `covg` keep XLA's
 # defaults, and tests/test_xla_flags.py checks that a closed loop compiled with XLA's defaults
 # equals the suite's to float64 round-off. XLA_FLAGS set by the caller wins; subprocesses the
-# tests start inherit it.
+# tests start inherit it. A run that selects the slow tests (`pytest -m slow`: long sweeps and
+# training, run-time bound, ~4x slower at -O0) keeps XLA's defaults (pytest_configure below; the
+# backend starts lazily, after it).
 TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+_CALLER_XLA_FLAGS = "XLA_FLAGS" in os.environ
 os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
+
+
+def selects_slow_tests(markexpr: str) -> bool:
+    """Whether a ``-m`` expression runs the slow tests (``slow``, ``slow or ...``; not the
+    default ``not slow``)."""
+    return "slow" in markexpr.replace("not slow", "")
+
+
+def pytest_configure(config):
+    if not _CALLER_XLA_FLAGS and selects_slow_tests(config.getoption("markexpr", "") or ""):
+        os.environ.pop("XLA_FLAGS", None)
 
 import jax  # noqa: E402
 

@@ -248,3 +248,13 @@ def test_wrong_function_hash_is_refused(tmp_path_factory):
     f.write_bytes(bytes(blob))
     with pytest.raises(export.BundleError, match="serialized function 'step_float64.jaxexport' hash mismatch"):
         export.OnlineController.load(bad / "b", use_function=True)
+
+
+def test_committed_bundle_deploys_the_shipped_qp_solver():
+    """The online controller runs the bundle's config as written: the committed bundle must carry the
+    shipped QP settings (2026-12-24: the D11 format upgrade had restored the format-1 manifest's
+    interior-point backend, and the online step ran 5 ms instead of 1.6)."""
+    from covg_jax.config import resolve_config
+
+    man = export.read_manifest("checkpoints/paper_sim")
+    assert man["config"]["controller"]["qp"]["backend"] == resolve_config("paper_sim").controller.qp.backend

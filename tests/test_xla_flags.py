@@ -46,3 +46,12 @@ def test_closed_loop_under_xla_defaults_equals_the_suites_flags(tmp_path):
     # ... and the two compilations agree to float64 round-off (measured 2e-15 m, 5e-15 in u)
     np.testing.assert_allclose(users["states"], ours["states"], rtol=0, atol=1e-10)
     np.testing.assert_allclose(users["u"], ours["u"], rtol=0, atol=1e-10)
+
+
+def test_only_the_default_run_takes_the_suites_flags():
+    from conftest import selects_slow_tests
+
+    assert not selects_slow_tests("not slow")  # the default (pyproject addopts): the suite's flags
+    assert not selects_slow_tests("")
+    assert selects_slow_tests("slow")  # `pytest -m slow`: run-time bound, XLA's defaults
+    assert selects_slow_tests("slow or not slow")

@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import dataclasses
-import functools
 from pathlib import Path
 
 import jax
@@ -111,6 +110,11 @@ class OnlineController:
             Z_star = sc.Z_star if Z_star is None else Z_star
         self.s_star = jnp.asarray(s_star, self.dtype)
         self.Z_star = jnp.asarray(Z_star, self.dtype)
+        # the controller state's leaves are committed device arrays throughout, as the step's outputs
+        # are: the initial state and the guard's replacements are put there too (_device), so the
+        # jitted call's signature (which includes committed-ness) never changes: one compile
+        self._dev = jax.devices("cpu")[0] if jax.default_backend() == "cpu" else jax.devices()[0]
+        self._false = self._device(False)
         cfg_, sy = cfg, self.system
         self._init = jax.jit(lambda p, o: ctl.init_state(cfg_, p, o, self.dtype))
         if exported is None:
@@ -118,13 +122,9 @@ class OnlineController:
                 u, c1, info = ctl.step(cfg_, p, c, o, ss, zs, sy)
                 return u, c1, {"kappa": info.kappa, "td_delta": info.td_delta, "qp_status": info.qp_status, "flags": info.flags}
 
-            self._jit_step = jitted = jax.jit(step)
-            host = functools.partial(jax.tree_util.tree_map, np.asarray)
-
-            def run(p, c, o, ss, zs):  # uniform host arguments: one compile (see the function path)
-                return jitted(p, host(c), host(o), ss, zs)
-
-            self._step = run
+            # the controller state stays where the step left it (device arrays, no host round trip
+            # of its ~40 leaves per sample; see _device)
+            self._jit_step = self._step = jax.jit(step)
         else:
             _, avals, (tp, tcs, to, n_p, n_c, n_o) = flat_step(cfg, self.dtype)
             if [(tuple(a.shape), a.dtype) for a in exported.in_avals] != [(tuple(a.shape), a.dtype) for a in avals]:
@@ -134,20 +134,24 @@ class OnlineController:
                                   "re-serialize it with `python -m covg_jax.bundle refresh BUNDLE`")
             self._treedefs = (tcs, n_c)
             call = self._call = jax.jit(exported.call)
-            # every argument as a host numpy array: the jitted exported call keys its cache on the
-            # argument kinds too (numpy vs device arrays), and a mix recompiled it (seconds) the
-            # first time the guard replaced a state leaf
+            # uniform argument kinds: the jitted exported call keys its cache on them too (numpy vs
+            # device arrays), and a mix recompiled it (seconds) the first time the guard replaced a
+            # state leaf; the state's leaves are committed device arrays throughout (_device), the
+            # observation's and the parameters' host arrays
             self._flat_params = [np.asarray(a) for a in jax.tree_util.tree_leaves(self.params)]
 
-            def step(p, c, o, ss, zs):
-                args = [np.asarray(a) for a in (*jax.tree_util.tree_leaves(c), *jax.tree_util.tree_leaves(o), ss, zs)]
-                outs = call(*self._flat_params, *args)
+            def step(p, c, o, ss, zs):  # state leaves as the last call left them (device arrays), the observation's from the host
+                outs = call(*self._flat_params, *jax.tree_util.tree_leaves(c), *jax.tree_util.tree_leaves(o), ss, zs)
                 u = outs[0]
                 c1 = jax.tree_util.tree_unflatten(tcs, outs[1:1 + n_c])
                 return u, c1, dict(zip(("kappa", "td_delta", "qp_status", "flags"), outs[1 + n_c:]))
 
             self._step = step
         self.reset()
+
+    def _device(self, tree):
+        """``tree``'s leaves as committed arrays on the controller's device (the step's outputs are)."""
+        return jax.device_put(tree, self._dev)
 
     @classmethod
     def load(cls, bundle: str | Path, use_function: bool = False, dtype=None, **kw) -> "OnlineController":
@@ -281,9 +285,9 @@ class OnlineController:
         sample_ok = not reasons
         obs = self._observation(clean)
         if self.state is None:
-            self.state = self._init(self.params, obs)
+            self.state = self._device(self._init(self.params, obs))
         elif drop_transition or not sample_ok:
-            self.state = self.state.replace(has_prev=np.asarray(False))
+            self.state = self.state.replace(has_prev=self._false)
         learned = bool(self._learns and bool(self.state.has_prev))
         prev_critic, prev_eig = self.state.critic, self.state.critic_eig
         u_core, new_state, info = self._step(self.params, self.state, obs, self.s_star, self.Z_star)
@@ -307,9 +311,9 @@ class OnlineController:
         u = guard.limit_input(u_cmd, self.u_applied, cfg)
         overridden = bool(np.any(np.abs(u - np.where(np.isfinite(u_core), u_core, np.inf)) > 1e-6 * (1.0 + np.abs(u))))
         if overridden:
-            new_state = new_state.replace(u_last=u.astype(self.np_dtype), plan_ok=np.asarray(False))
+            new_state = new_state.replace(u_last=self._device(u.astype(self.np_dtype)), plan_ok=self._false)
         if reasons or overridden:  # the transition out of this sample is not learned from either
-            new_state = new_state.replace(has_prev=np.asarray(False))
+            new_state = new_state.replace(has_prev=self._false)
         self.state = new_state
         self.last_time = t
         return self._finish(u, reasons, flags, learned, detail)
