@@ -332,6 +332,16 @@ def test_critic_check():
     asym = eye.copy()
     asym[0, 1] = 1.0
     assert not guard.critic_ok(eye, asym, g)
+    # with the eigenvalues the controller state carries: the same verdicts as a fresh eigvalsh
+    rng = np.random.default_rng(0)
+    for span in (1.0, 0.9 * g.log_eig_span_max, 1.1 * g.log_eig_span_max):
+        Q, _ = np.linalg.qr(rng.normal(size=(8, 8)))
+        w = np.linspace(-span / 2, span / 2, 8)
+        L = Q @ np.diag(w) @ Q.T
+        L = 0.5 * (L + L.T)
+        assert guard.critic_ok(L, eye, g, np.stack([w, np.zeros(8)])) == guard.critic_ok(L, eye, g) == (span <= g.log_eig_span_max)
+    assert not guard.critic_ok(eye, eye, g, np.stack([np.full(8, np.nan), np.zeros(8)]))  # a non-finite carried eigenvalue
+    assert not guard.critic_ok(np.full((8, 8), np.nan), eye, g, np.zeros((2, 8)))  # the logs themselves still checked
 
 
 def test_guard_settings_validation():

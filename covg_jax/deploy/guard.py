@@ -337,14 +337,17 @@ def target_azimuth(cfg: Config, state: np.ndarray, s: np.ndarray, visible: np.nd
     return math.atan2(ray[1], ray[0])
 
 
-def critic_ok(L_risk: np.ndarray, L_safe: np.ndarray, g: GuardSettings) -> bool:
+def critic_ok(L_risk: np.ndarray, L_safe: np.ndarray, g: GuardSettings, log_eigs: np.ndarray | None = None) -> bool:
     """Both log-critics finite, symmetric, and with eigenvalue spread <= ``log_eig_span_max``
-    (so ``P = expm(L)`` is SPD with condition number <= exp(span))."""
-    for L in (L_risk, L_safe):
+    (so ``P = expm(L)`` is SPD with condition number <= exp(span)). ``log_eigs`` (2, n): the
+    eigenvalues the controller state carries for the two logs (``ControllerState.critic_eig``, from
+    which the next step builds P): the spread is read from them instead of a fresh ``eigvalsh``
+    per log (the online step's guard, ~0.1 ms a sample)."""
+    for i, L in enumerate((L_risk, L_safe)):
         L = np.asarray(L, np.float64)
         if not np.all(np.isfinite(L)) or np.max(np.abs(L - L.T)) > 1e-6 * max(1.0, np.max(np.abs(L))):
             return False
-        w = np.linalg.eigvalsh(0.5 * (L + L.T))
-        if w[-1] - w[0] > g.log_eig_span_max:
+        w = np.linalg.eigvalsh(0.5 * (L + L.T)) if log_eigs is None else np.asarray(log_eigs[i], np.float64)
+        if not np.all(np.isfinite(w)) or np.max(w) - np.min(w) > g.log_eig_span_max:
             return False
     return True

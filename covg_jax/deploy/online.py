@@ -298,7 +298,8 @@ class OnlineController:
         u_core = np.asarray(u_core, np.float64)
         if not np.all(np.isfinite(u_core)):
             reasons.append("controller_output_nonfinite")
-        if learned and not guard.critic_ok(np.asarray(new_state.critic.L_risk), np.asarray(new_state.critic.L_safe), g):
+        if learned and not guard.critic_ok(np.asarray(new_state.critic.L_risk), np.asarray(new_state.critic.L_safe), g,
+                                           np.asarray(new_state.critic_eig.log_eigs)):
             new_state = new_state.replace(critic=prev_critic, critic_eig=prev_eig)
             reasons.append("td_rejected")
             learned = False
