@@ -113,7 +113,7 @@ class OnlineController:
         # the controller state's leaves are committed device arrays throughout, as the step's outputs
         # are: the initial state and the guard's replacements are put there too (_device), so the
         # jitted call's signature (which includes committed-ness) never changes: one compile
-        self._dev = jax.devices("cpu")[0] if jax.default_backend() == "cpu" else jax.devices()[0]
+        self._dev = jax.devices()[0]
         self._false = self._device(False)
         cfg_, sy = cfg, self.system
         self._init = jax.jit(lambda p, o: ctl.init_state(cfg_, p, o, self.dtype))
