@@ -16,7 +16,8 @@ A bundle is a folder (format version :data:`FORMAT_VERSION`):
   function's file, dtype, hash and flat signature;
 * ``step_<dtype>.jaxexport`` (optional): the jitted controller step serialized with ``jax.export``,
   with flat array inputs/outputs (no custom pytree registration needed to call it):
-  ``f(*param_leaves, *state_leaves, *obs_leaves, s_star, Z_star) -> (u, *state_leaves', kappa, td_delta, qp_status, flags)``.
+  ``f(*param_leaves, *carry, *obs_leaves, s_star, Z_star) -> carry'``, the carry ``(u, state,
+  {kappa, td_delta, qp_status, flags})`` packed one buffer per dtype (:func:`deployed_step`).
 
 Loading checks, in order, and refuses with a :class:`BundleError` naming what is wrong: the
 manifest exists and parses; the format version; every array named by the manifest and by the
@@ -37,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from covg_jax import __version__
-from covg_jax.control import adp, context, controller as ctl
+from covg_jax.control import adp, context, controller as ctl, packing
 from covg_jax.model import lidar as lidar_mod
 from covg_jax.config import Config, config_from_dict, config_to_dict, replace
 from covg_jax.fsutil import atomic_folder
@@ -112,28 +113,47 @@ def _templates(cfg: Config, dtype):
     return params, cstate, obs
 
 
-def flat_step(cfg: Config, dtype):
-    """``(f, avals, treedefs)``: the controller step on flat leaves, for ``jax.export``."""
+# the diagnostics the deployed step returns (critic_*: adp.critic_health of the new state, for the guard)
+STEP_INFO = ("kappa", "td_delta", "qp_status", "flags", "critic_spread", "critic_asym")
+
+
+def _info(cstate, info) -> dict:
+    spread, asym = adp.critic_health(cstate.critic, cstate.critic_eig)
+    return {"kappa": info.kappa, "td_delta": info.td_delta, "qp_status": info.qp_status, "flags": info.flags,
+            "critic_spread": spread, "critic_asym": asym}
+
+
+def deployed_step(cfg: Config, dtype, system=None):
+    """``(f, avals, layout, treedefs)``: the controller step as deployed (``OnlineController``, and
+    what ``jax.export`` serializes). ``f(*param_leaves, *carry, *observation_leaves, s_star, Z_star)
+    -> carry'``, where the carry is ``(u, ControllerState, {STEP_INFO})`` packed into one buffer per
+    dtype by ``layout`` (``control/packing.py``: a call pays per output buffer, ~7 us each; the
+    unpacked step returned ~45). The step reads only the carry's controller state; ``u`` and the
+    diagnostics are its outputs. ``treedefs``: ``(params, observation, n_params, n_obs)``."""
     params, cstate, obs = _templates(cfg, dtype)
     lp, tp = jax.tree_util.tree_flatten(params)
-    lc, tcs = jax.tree_util.tree_flatten(cstate)
     lo, to = jax.tree_util.tree_flatten(obs)
-    n_p, n_c, n_o = len(lp), len(lc), len(lo)
+    n_p, n_o = len(lp), len(lo)
+    s_star, Z_star = jnp.zeros(8, dtype), jnp.zeros(4, dtype)
+    info = jax.eval_shape(lambda p, c, o: _info(*ctl.step(cfg, p, c, o, s_star, Z_star)[1:]), params, cstate, obs)
+    carry = (jnp.zeros(4, dtype), cstate, {k: jnp.zeros(a.shape, a.dtype) for k, a in info.items()})
+    layout = packing.Layout.of(carry)
+    nb = len(layout.sizes)
 
     def f(*flat):
         p = jax.tree_util.tree_unflatten(tp, flat[:n_p])
-        c = jax.tree_util.tree_unflatten(tcs, flat[n_p:n_p + n_c])
-        o = jax.tree_util.tree_unflatten(to, flat[n_p + n_c:n_p + n_c + n_o])
-        s_star, Z_star = flat[-2], flat[-1]
-        u, c1, info = ctl.step(cfg, p, c, o, s_star, Z_star)
-        return (u, *jax.tree_util.tree_leaves(c1), info.kappa, info.td_delta, info.qp_status, info.flags)
+        c = layout.unpack(flat[n_p:n_p + nb])[1]
+        o = jax.tree_util.tree_unflatten(to, flat[n_p + nb:n_p + nb + n_o])
+        u, c1, inf = ctl.step(cfg, p, c, o, flat[-2], flat[-1], system)
+        return layout.pack((u, c1, _info(c1, inf)))
 
-    avals = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in (*lp, *lc, *lo, jnp.zeros(8, dtype), jnp.zeros(4, dtype))]
-    return f, avals, (tp, tcs, to, n_p, n_c, n_o)
+    avals = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in lp] + layout.avals() + \
+        [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in (*lo, s_star, Z_star)]
+    return f, avals, layout, (tp, to, n_p, n_o)
 
 
 def serialize_step(cfg: Config, dtype) -> tuple[bytes, dict]:
-    f, avals, _ = flat_step(cfg, dtype)
+    f, avals, _, _ = deployed_step(cfg, dtype)
     exp = jax.export.export(jax.jit(f))(*avals)
     sig = {"inputs": [[list(a.shape), str(a.dtype)] for a in avals], "outputs": [[list(a.shape), str(a.dtype)] for a in exp.out_avals]}
     return exp.serialize(), sig

@@ -8,7 +8,7 @@ layers, docs/architecture.md):
 
 from covg_jax.bundle import (  # noqa: F401
     CHECKPOINTS_DIR, COVG_CONTROLLER_KEYS, FORMAT_VERSION, PARAM_NAMES, BundleError, _param_relevant, _templates, arrays_hash,
-    compatible, config_hash, default_params, expected_shapes, flat_step, load_bundle, load_function, manifest_config,
+    compatible, config_hash, default_params, expected_shapes, deployed_step, load_bundle, load_function, manifest_config,
     param_arrays, params_from_arrays, read_manifest, serialize_step, write_bundle,
 )
 from covg_jax.deploy.online import OnlineController, ranges_from_points, scan_from_ranges  # noqa: F401

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from covg_jax.control import controller as ctl
+from covg_jax.control import adp, controller as ctl
 from covg_jax import export
 from covg_jax.deploy import guard
 from covg_jax.sim import episode as sim
@@ -304,21 +304,22 @@ def test_structural_errors_name_the_argument(rig):
 def test_failed_or_nonfinite_core_output(rig, monkeypatch):
     d = Driver(rig)
     oc = d.oc
-    real = oc._step
+    real, layout = oc._call, oc._layout
 
-    def broken(p, c, o, ss, zs):
-        u, c1, info = real(p, c, o, ss, zs)
-        info = dict(info, flags=jnp.asarray(ctl.FLAG_QP_FAILED | ctl.FLAG_FALLBACK, jnp.int32))
-        bad_critic = c1.critic.replace(L_risk=jnp.full_like(c1.critic.L_risk, jnp.nan))
-        return jnp.full_like(u, jnp.nan), c1.replace(critic=bad_critic), info
+    def broken(*args):  # the deployed step's packed carry, unpacked, corrupted and packed again
+        u, c1, info = layout.unpack_host(real(*args))
+        info = dict(info, flags=np.asarray(ctl.FLAG_QP_FAILED | ctl.FLAG_FALLBACK, np.int32),
+                    critic_spread=np.asarray(np.nan, u.dtype))  # what the step reports of a NaN critic
+        bad_critic = c1.critic.replace(L_risk=np.full_like(c1.critic.L_risk, np.nan))
+        return oc._device(layout.pack_host((np.full_like(u, np.nan), c1.replace(critic=bad_critic), info)))
 
     before = _critic(oc)
-    monkeypatch.setattr(oc, "_step", broken)
+    monkeypatch.setattr(oc, "_call", broken)
     u = d.step()
     assert_status(oc, "safe_stop", "qp_fallback", "controller_output_nonfinite", "td_rejected")
     assert np.all(np.isfinite(u))
     assert _same(before, _critic(oc))  # the corrupt critic is not kept
-    monkeypatch.setattr(oc, "_step", real)
+    monkeypatch.setattr(oc, "_call", real)
     d.step()
     assert np.all(np.isfinite(_critic(oc)[0]))
 
@@ -342,6 +343,36 @@ def test_critic_check():
         assert guard.critic_ok(L, eye, g, np.stack([w, np.zeros(8)])) == guard.critic_ok(L, eye, g) == (span <= g.log_eig_span_max)
     assert not guard.critic_ok(eye, eye, g, np.stack([np.full(8, np.nan), np.zeros(8)]))  # a non-finite carried eigenvalue
     assert not guard.critic_ok(np.full((8, 8), np.nan), eye, g, np.zeros((2, 8)))  # the logs themselves still checked
+
+
+def test_critic_health_on_device_gives_the_guards_verdict():
+    """The deployed step's critic_spread / critic_asym (adp.critic_health, jitted) give the verdict
+    of the numpy critic_ok on the same critic and carried eigenvalues: spreads on both sides of the
+    bound, an asymmetric log, a NaN entry, a NaN eigenvalue."""
+    g = guard.GuardSettings()
+    health = jax.jit(adp.critic_health)
+    rng = np.random.default_rng(1)
+    cases = []
+    for span in (1.0, 0.99 * g.log_eig_span_max, 1.01 * g.log_eig_span_max):
+        Q, _ = np.linalg.qr(rng.normal(size=(8, 8)))
+        w = np.linspace(-span / 2, span / 2, 8)
+        L = 0.5 * (Q @ np.diag(w) @ Q.T + (Q @ np.diag(w) @ Q.T).T)
+        cases.append((L, np.eye(8), np.stack([w, np.zeros(8)])))
+    asym = np.eye(8)
+    asym[0, 1] = 1e-3
+    cases.append((np.eye(8), asym, np.zeros((2, 8))))
+    nan_L = np.eye(8)
+    nan_L[2, 3] = np.nan
+    cases.append((nan_L, np.eye(8), np.zeros((2, 8))))
+    cases.append((np.eye(8), np.eye(8), np.stack([np.full(8, np.nan), np.zeros(8)])))
+    verdicts = []
+    for L_r, L_s, w in cases:
+        critic = adp.CriticParams(L_risk=jnp.asarray(L_r, jnp.float32), L_safe=jnp.asarray(L_s, jnp.float32))
+        eig = adp.CriticEig(log_eigs=jnp.asarray(w, jnp.float32), eigvecs=jnp.zeros((2, 8, 8), jnp.float32))
+        spread, asy = health(critic, eig)
+        verdicts.append(guard.critic_stats_ok(spread, asy, g))
+        assert verdicts[-1] == guard.critic_ok(L_r, L_s, g, w)
+    assert verdicts == [True, True, False, False, False, False]
 
 
 def test_guard_settings_validation():

@@ -524,3 +524,16 @@ def project_critic(critic: CriticParams, settings: TDSettings = TDSettings()) ->
         L_risk=clamp_log_eigs(critic.L_risk, settings.log_eig_min, settings.log_eig_max),
         L_safe=clamp_log_eigs(critic.L_safe, settings.log_eig_min, settings.log_eig_max),
     )
+
+
+def critic_health(critic: CriticParams, eig: CriticEig) -> tuple[Array, Array]:
+    """``(spread, asymmetry)`` of both log-critics, for the online guard (``guard.critic_stats_ok``,
+    the verdict of ``guard.critic_ok``): the largest eigenvalue spread of the carried ``log_eigs``
+    (so cond P = exp(spread)) and the largest relative asymmetry max|L - L^T| / max(1, max|L|);
+    NaN where any entry is non-finite."""
+    L = jnp.stack([critic.L_risk, critic.L_safe])
+    finite = jnp.all(jnp.isfinite(L)) & jnp.all(jnp.isfinite(eig.log_eigs))
+    asym = jnp.max(jnp.abs(L - jnp.swapaxes(L, 1, 2)), axis=(1, 2)) / jnp.maximum(1.0, jnp.max(jnp.abs(L), axis=(1, 2)))
+    spread = jnp.max(eig.log_eigs, axis=1) - jnp.min(eig.log_eigs, axis=1)
+    nan = jnp.asarray(jnp.nan, L.dtype)
+    return jnp.where(finite, jnp.max(spread), nan), jnp.where(finite, jnp.max(asym), nan)

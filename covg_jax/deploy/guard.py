@@ -319,22 +319,33 @@ def shape_command(cfg: Config, g: GuardSettings, u_ctrl, reasons, detail, gimbal
     return u
 
 
+def _r_opt() -> tuple:
+    from covg_jax.model.kinematics import R_OPT
+
+    return tuple(tuple(float(v) for v in row) for row in np.asarray(R_OPT, np.float64))
+
+
+_R_OPT = _r_opt()
+
+
 def target_azimuth(cfg: Config, state: np.ndarray, s: np.ndarray, visible: np.ndarray) -> float:
     """World azimuth of the camera ray through the centroid of the visible features (eq. 35):
     numpy twin of ``vicg.target_azimuth`` on ``kinematics.camera_pose`` (``wRc = Rz(theta + psi)
     Ry(phi) R_opt``; the offsets do not change a direction)."""
-    from covg_jax.model.kinematics import R_OPT
-
     C = cfg.camera
     uv = np.asarray(s, np.float64).reshape(4, 2)[np.asarray(visible, bool)]
-    xn = float(np.mean((uv[:, 0] - C.cx) / C.fx))
-    yn = float(np.mean((uv[:, 1] - C.cy) / C.fy))
+    m = uv.mean(axis=0)
+    xn, yn = (float(m[0]) - C.cx) / C.fx, (float(m[1]) - C.cy) / C.fy
     a, phi = float(state[2] + state[3]), float(state[4])
-    ca, sa, cp, sp = math.cos(a), math.sin(a), math.cos(phi), math.sin(phi)
-    Rz = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])
-    Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    ray = Rz @ Ry @ np.asarray(R_OPT, np.float64) @ np.array([xn, yn, 1.0])
-    return math.atan2(ray[1], ray[0])
+    # ray = Rz(a) Ry(phi) R_OPT [xn, yn, 1] in scalars (a few us where 3 x 3 numpy products took ~30)
+    r = _R_OPT
+    c0 = r[0][0] * xn + r[0][1] * yn + r[0][2]
+    c1 = r[1][0] * xn + r[1][1] * yn + r[1][2]
+    c2 = r[2][0] * xn + r[2][1] * yn + r[2][2]
+    cp, sp = math.cos(phi), math.sin(phi)
+    b0, b1 = cp * c0 + sp * c2, c1
+    ca, sa = math.cos(a), math.sin(a)
+    return math.atan2(sa * b0 + ca * b1, ca * b0 - sa * b1)
 
 
 def critic_ok(L_risk: np.ndarray, L_safe: np.ndarray, g: GuardSettings, log_eigs: np.ndarray | None = None) -> bool:
@@ -351,3 +362,10 @@ def critic_ok(L_risk: np.ndarray, L_safe: np.ndarray, g: GuardSettings, log_eigs
         if not np.all(np.isfinite(w)) or np.max(w) - np.min(w) > g.log_eig_span_max:
             return False
     return True
+
+
+def critic_stats_ok(spread, asym, g: GuardSettings) -> bool:
+    """:func:`critic_ok`'s verdict from ``adp.critic_health`` (the deployed step's ``critic_spread``
+    and ``critic_asym``, computed on the device: two scalars compared instead of ~15 numpy calls
+    per sample; a NaN fails both comparisons)."""
+    return bool(float(spread) <= g.log_eig_span_max and float(asym) <= 1e-6)

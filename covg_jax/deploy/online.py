@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from covg_jax.bundle import BundleError, flat_step, load_bundle, load_function, read_manifest
+from covg_jax.bundle import STEP_INFO, BundleError, deployed_step, load_bundle, load_function, read_manifest
 from covg_jax.config import Config
 from covg_jax.control import adp, controller as ctl
 from covg_jax.deploy import guard
@@ -110,43 +110,32 @@ class OnlineController:
             Z_star = sc.Z_star if Z_star is None else Z_star
         self.s_star = jnp.asarray(s_star, self.dtype)
         self.Z_star = jnp.asarray(Z_star, self.dtype)
-        # the controller state's leaves are committed device arrays throughout, as the step's outputs
-        # are: the initial state and the guard's replacements are put there too (_device), so the
-        # jitted call's signature (which includes committed-ness) never changes: one compile
+        # The deployed step (bundle.deployed_step): the carry (u, controller state, diagnostics)
+        # packed one buffer per dtype, so a call returns 3 buffers instead of ~45 (control/
+        # packing.py). The carry stays where the step left it (committed device arrays, no host
+        # round trip), as do the parameters; the observation's leaves come from the host. Every
+        # argument keeps its kind (committed device array or numpy) from call to call, so the
+        # jitted call never recompiles (the guard's replacements are put on the device too).
         self._dev = jax.devices()[0]
-        self._false = self._device(False)
-        cfg_, sy = cfg, self.system
-        self._init = jax.jit(lambda p, o: ctl.init_state(cfg_, p, o, self.dtype))
-        if exported is None:
-            def step(p, c, o, ss, zs):  # the same outputs as the serialized function
-                u, c1, info = ctl.step(cfg_, p, c, o, ss, zs, sy)
-                return u, c1, {"kappa": info.kappa, "td_delta": info.td_delta, "qp_status": info.qp_status, "flags": info.flags}
+        f, avals, self._layout, _ = deployed_step(cfg, self.dtype, None if exported is not None else self.system)
+        self._flat_params = [self._device(a) for a in jax.tree_util.tree_leaves(self.params)]
+        layout, cfg_, dtype = self._layout, cfg, self.dtype
 
-            # the controller state stays where the step left it (device arrays, no host round trip
-            # of its ~40 leaves per sample; see _device)
-            self._jit_step = self._step = jax.jit(step)
+        def init(p, o):  # the first carry: the initial state, zero command and diagnostics
+            zero = layout.unpack(tuple(jnp.zeros(n, d) for n, d in zip(layout.sizes, layout.dtypes)))
+            return layout.pack((zero[0], ctl.init_state(cfg_, p, o, dtype), zero[2]))
+
+        self._init = jax.jit(init)
+        if exported is None:
+            self._call = jax.jit(f)
         else:
-            _, avals, (tp, tcs, to, n_p, n_c, n_o) = flat_step(cfg, self.dtype)
             if [(tuple(a.shape), a.dtype) for a in exported.in_avals] != [(tuple(a.shape), a.dtype) for a in avals]:
                 # a function serialized for another layout of the controller state (or parameters)
                 raise BundleError(f"the bundle's serialized step takes {len(exported.in_avals)} inputs, this library's "
                                   f"step {len(avals)} of other shapes or dtypes (its controller state changed since the bundle was written): "
                                   "re-serialize it with `python -m covg_jax.bundle refresh BUNDLE`")
-            self._treedefs = (tcs, n_c)
-            call = self._call = jax.jit(exported.call)
-            # uniform argument kinds: the jitted exported call keys its cache on them too (numpy vs
-            # device arrays), and a mix recompiled it (seconds) the first time the guard replaced a
-            # state leaf; the state's leaves are committed device arrays throughout (_device), the
-            # observation's and the parameters' host arrays
-            self._flat_params = [np.asarray(a) for a in jax.tree_util.tree_leaves(self.params)]
-
-            def step(p, c, o, ss, zs):  # state leaves as the last call left them (device arrays), the observation's from the host
-                outs = call(*self._flat_params, *jax.tree_util.tree_leaves(c), *jax.tree_util.tree_leaves(o), ss, zs)
-                u = outs[0]
-                c1 = jax.tree_util.tree_unflatten(tcs, outs[1:1 + n_c])
-                return u, c1, dict(zip(("kappa", "td_delta", "qp_status", "flags"), outs[1 + n_c:]))
-
-            self._step = step
+            self._call = jax.jit(exported.call)
+        self._jit_step = self._call
         self.reset()
 
     def _device(self, tree):
@@ -174,7 +163,7 @@ class OnlineController:
             self.s_star = jnp.asarray(s_star, self.dtype)
         if Z_star is not None:
             self.Z_star = jnp.asarray(Z_star, self.dtype)
-        self.state = None
+        self._set_carry(None)
         self.last_time = None
         self.last_info = None
         self.status = guard.Status(guard.OK, ())
@@ -189,6 +178,28 @@ class OnlineController:
         self._last_seen: float | None = None
         self._first_time: float | None = None
         self._clock_stalls = 0
+
+    @property
+    def state(self) -> ctl.ControllerState | None:
+        """The controller state the next step starts from (read-only numpy views of the carry;
+        None before the first step)."""
+        if self._carry is None:
+            return None
+        if self._view is None:
+            if self._host is None:
+                self._host = self._layout.host(self._carry)
+            self._view = self._layout.unpack_host(self._host)
+        return self._view[1]
+
+    def _set_carry(self, carry, host=None) -> None:
+        """The next step's carry (device buffers) and, where known, their host copies."""
+        self._carry, self._host, self._view = carry, host, None
+
+    def _with_state(self, view, **fields):
+        """A device carry of ``view`` (an unpacked carry) with the state's ``fields`` replaced (the
+        guard's interventions: a host repack, ~20 us, on the samples that need one)."""
+        u, st, info = view
+        return self._device(self._layout.pack_host((u, st.replace(**fields), info)))
 
     @property
     def critic(self) -> tuple[np.ndarray, np.ndarray]:
@@ -284,23 +295,29 @@ class OnlineController:
         # --- the core step; only a clean sample is learned from
         sample_ok = not reasons
         obs = self._observation(clean)
-        if self.state is None:
-            self.state = self._device(self._init(self.params, obs))
+        if self._carry is None:
+            self._set_carry(self._device(self._init(self.params, obs)))
         elif drop_transition or not sample_ok:
-            self.state = self.state.replace(has_prev=self._false)
-        learned = bool(self._learns and bool(self.state.has_prev))
-        prev_critic, prev_eig = self.state.critic, self.state.critic_eig
-        u_core, new_state, info = self._step(self.params, self.state, obs, self.s_star, self.Z_star)
-        self.last_info = info
+            self._set_carry(self._with_state(self._layout.unpack_host(self._carry), has_prev=False))
+        L = self._layout
+        if self._host is None:
+            self._host = L.host(self._carry)
+        has_prev = bool(L.leaf(self._host, "1.has_prev"))
+        learned = bool(self._learns and has_prev)
+        out = self._call(*self._flat_params, *self._carry, *jax.tree_util.tree_leaves(obs), self.s_star, self.Z_star)
+        host = L.host(out)  # the hot path reads the few leaves it needs (the whole tree on demand: state)
+        u_core = L.leaf(host, "0")
+        self.last_info = info = {k: L.leaf(host, f"2.{k}") for k in STEP_INFO}
         flags = int(info["flags"])
         if flags & ctl.FLAG_QP_FAILED:
             reasons.append("qp_fallback")
         u_core = np.asarray(u_core, np.float64)
         if not np.all(np.isfinite(u_core)):
             reasons.append("controller_output_nonfinite")
-        if learned and not guard.critic_ok(np.asarray(new_state.critic.L_risk), np.asarray(new_state.critic.L_safe), g,
-                                           np.asarray(new_state.critic_eig.log_eigs)):
-            new_state = new_state.replace(critic=prev_critic, critic_eig=prev_eig)
+        fix = {}
+        if learned and not guard.critic_stats_ok(info["critic_spread"], info["critic_asym"], g):
+            old_state = self.state  # the carry this step started from
+            fix.update(critic=old_state.critic, critic_eig=old_state.critic_eig)
             reasons.append("td_rejected")
             learned = False
         if seen:
@@ -312,10 +329,13 @@ class OnlineController:
         u = guard.limit_input(u_cmd, self.u_applied, cfg)
         overridden = bool(np.any(np.abs(u - np.where(np.isfinite(u_core), u_core, np.inf)) > 1e-6 * (1.0 + np.abs(u))))
         if overridden:
-            new_state = new_state.replace(u_last=self._device(u.astype(self.np_dtype)), plan_ok=self._false)
+            fix.update(u_last=u.astype(self.np_dtype), plan_ok=np.asarray(False))
         if reasons or overridden:  # the transition out of this sample is not learned from either
-            new_state = new_state.replace(has_prev=self._false)
-        self.state = new_state
+            fix.update(has_prev=np.asarray(False))
+        if fix:
+            self._set_carry(self._with_state(L.unpack_host(out), **fix))
+        else:
+            self._set_carry(out, host)
         self.last_time = t
         return self._finish(u, reasons, flags, learned, detail)
 

@@ -1,0 +1,121 @@
+"""A pytree of arrays kept as one flat buffer per dtype (issue 29: the deployed step's latency).
+
+A jitted call pays per output buffer (a copy thunk, an allocation and a Python array object: about
+7 us each on these CPUs), so a step that returns the controller state's ~40 leaves, the command
+and its diagnostics spends ~0.3 ms returning them. The deployed step (``deploy/online.py``, the
+serialized function of a bundle) carries the state packed instead: ``Layout.pack`` puts every
+leaf of a template tree into the buffer of its dtype (row-major, in leaf order), ``unpack`` cuts
+them out again (inside a jitted function both are free: static slices and reshapes), and the host
+side reads a packed tree through numpy views (``unpack_host``) without a device call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where each leaf of a tree of fixed structure, shapes and dtypes lives in the per-dtype buffers."""
+
+    treedef: Any
+    dtypes: tuple[np.dtype, ...]  # one buffer per dtype, in first-seen leaf order
+    slots: tuple[tuple[int, int, int, tuple[int, ...]], ...]  # per leaf: (buffer, offset, size, shape)
+    sizes: tuple[int, ...]  # elements per buffer
+    names: tuple[str, ...]  # per leaf: its key path, dotted ("1.critic.L_risk", "2.flags")
+
+    @classmethod
+    def of(cls, tree) -> "Layout":
+        """The layout of ``tree`` (its leaves' shapes and dtypes; values are not read)."""
+        with_paths, treedef = jax.tree_util.tree_flatten_with_path(tree)
+        leaves = [leaf for _, leaf in with_paths]
+        names = tuple(".".join(_key_name(k) for k in path) for path, _ in with_paths)
+        dtypes: list[np.dtype] = []
+        sizes: list[int] = []
+        slots = []
+        for leaf in leaves:
+            dt = np.dtype(jnp.result_type(leaf))
+            if dt not in dtypes:
+                dtypes.append(dt)
+                sizes.append(0)
+            b = dtypes.index(dt)
+            shape = tuple(int(n) for n in np.shape(leaf))
+            size = int(np.prod(shape, dtype=int))
+            slots.append((b, sizes[b], size, shape))
+            sizes[b] += size
+        return cls(treedef, tuple(dtypes), tuple(slots), tuple(sizes), names)
+
+    def avals(self) -> list[jax.ShapeDtypeStruct]:
+        return [jax.ShapeDtypeStruct((n,), dt) for n, dt in zip(self.sizes, self.dtypes)]
+
+    def _check(self, tree) -> list:
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        if treedef != self.treedef:
+            raise ValueError(f"packing: the tree's structure {treedef} is not the layout's {self.treedef}")
+        return leaves
+
+    def pack(self, tree) -> tuple[jax.Array, ...]:
+        """The buffers of ``tree`` (traceable)."""
+        leaves = self._check(tree)
+        parts: list[list] = [[] for _ in self.dtypes]
+        for leaf, (b, _, _, _) in zip(leaves, self.slots):
+            parts[b].append(jnp.ravel(jnp.asarray(leaf, self.dtypes[b])))
+        return tuple(jnp.concatenate(p) if p else jnp.zeros((0,), dt) for p, dt in zip(parts, self.dtypes))
+
+    def pack_host(self, tree) -> tuple[np.ndarray, ...]:
+        """The buffers of ``tree`` as numpy arrays (no device call)."""
+        leaves = self._check(tree)
+        out = [np.empty(n, dt) for n, dt in zip(self.sizes, self.dtypes)]
+        for leaf, (b, o, n, _) in zip(leaves, self.slots):
+            out[b][o:o + n] = np.asarray(leaf, self.dtypes[b]).reshape(-1)
+        return tuple(out)
+
+    def unpack(self, bufs):
+        """The tree from its buffers (traceable: static slices)."""
+        self._check_bufs(bufs)
+        leaves = [bufs[b][o:o + n].reshape(shape) for b, o, n, shape in self.slots]
+        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+
+    def unpack_host(self, bufs):
+        """The tree from host copies of its buffers: numpy views into them (read-only)."""
+        host = [np.asarray(a) for a in bufs]
+        self._check_bufs(host)
+        for h in host:
+            h.flags.writeable = False  # a copy or a read-only view already; the views inherit it
+        return jax.tree_util.tree_unflatten(self.treedef, [host[b][o:o + n].reshape(shape) for b, o, n, shape in self.slots])
+
+    def host(self, bufs) -> list[np.ndarray]:
+        """Host copies of the buffers (read-only), for :meth:`leaf`."""
+        host = [np.asarray(a) for a in bufs]
+        self._check_bufs(host)
+        return host
+
+    def leaf(self, host: list[np.ndarray], name: str) -> np.ndarray:
+        """One leaf of host buffers by its dotted key path (a view; a hot path reads a few leaves
+        without building the whole tree, ~35 us for the controller's carry)."""
+        b, o, n, shape = self.slots[self._index[name]]
+        return host[b][o:o + n].reshape(shape)
+
+    @property
+    def _index(self) -> dict[str, int]:
+        idx = self.__dict__.get("_index_cache")
+        if idx is None:
+            idx = {nm: i for i, nm in enumerate(self.names)}
+            object.__setattr__(self, "_index_cache", idx)
+        return idx
+
+    def _check_bufs(self, bufs) -> None:
+        if len(bufs) != len(self.dtypes) or any(tuple(np.shape(a)) != (n,) for a, n in zip(bufs, self.sizes)):
+            raise ValueError(f"packing: expected buffers of sizes {self.sizes}, got {[np.shape(a) for a in bufs]}")
+
+
+def _key_name(k) -> str:
+    for attr in ("name", "key", "idx"):
+        if hasattr(k, attr):
+            return str(getattr(k, attr))
+    return str(k)
