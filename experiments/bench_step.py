@@ -28,10 +28,13 @@ from covg_jax.solvers import qp
 from covg_jax.sim import episode as sim  # noqa: E402
 from covg_jax.config import replace, resolve_config  # noqa: E402
 from covg_jax.model.scene import scene_from_config  # noqa: E402
+from covg_jax.bundle import deployed_step  # noqa: E402
 
 
 def calls(cfg, dtype):
-    """The three jitted calls of one (method, dtype) with their arguments: the whole step, the
+    """The jitted calls of one (method, dtype) with their arguments: the whole step (``ctl.step``
+    on pytrees), the deployed step (``bundle.deployed_step``: the same step with its carry packed
+    one buffer per dtype, as ``OnlineController`` and a bundle's serialized function run it), the
     assembly alone (``prepare``: sense -> learn -> guide -> the QP's data) and the QP solve alone."""
     scene = scene_from_config(cfg, dtype)
     params = ctl.init_params(cfg, dtype)
@@ -44,7 +47,12 @@ def calls(cfg, dtype):
     prob = prep(params, cs, obs)
     settings = ctl.qp_settings(cfg, dtype)
     solve = jax.jit(lambda H, f, C, d: qp.solve(H, f, C, d, settings).x)
-    return (dict(step=(step, (params, cs, obs)), assembly=(prep, (params, cs, obs)), qp=(solve, (prob.H, prob.f, prob.C, prob.d))),
+    f, _, layout, _ = deployed_step(cfg, dtype)
+    zero = layout.unpack(tuple(jnp.zeros(n, d) for n, d in zip(layout.sizes, layout.dtypes)))
+    carry = tuple(jax.device_put(layout.pack((zero[0], cs, zero[2]))))
+    dargs = (*jax.tree_util.tree_leaves(params), *carry, *jax.tree_util.tree_leaves(obs), scene.s_star, scene.Z_star)
+    return (dict(step=(step, (params, cs, obs)), deployed=(jax.jit(f), dargs), assembly=(prep, (params, cs, obs)),
+                 qp=(solve, (prob.H, prob.f, prob.C, prob.d))),
             (int(prob.H.shape[0]), int(prob.C.shape[0])))
 
 
@@ -58,8 +66,9 @@ def bench(cfgs: dict, repeats: int) -> dict:
     t = time_interleaved(every, repeats=repeats, warmup=2)  # compile + warm
     out = {}
     for key in cfgs:
-        med = {part: 1e3 * float(np.median(t[(key, part)])) for part in ("step", "assembly", "qp")}
+        med = {part: 1e3 * float(np.median(t[(key, part)])) for part in ("step", "deployed", "assembly", "qp")}
         out[key] = dict(step_ms=med["step"], step_p99_ms=1e3 * float(np.percentile(t[(key, "step")], 99)),
+                        deployed_ms=med["deployed"], deployed_p99_ms=1e3 * float(np.percentile(t[(key, "deployed")], 99)),
                         assemble_ms=med["assembly"], qp_ms=med["qp"], n=shapes[key][0], m=shapes[key][1])
     return out
 
@@ -86,7 +95,8 @@ def main():
     out = {}
     print(f"config {args.config}, horizon {'/'.join(str(h) for h in horizons) if args.horizons else base.controller.horizon}, "
           f"backend {base.controller.qp.backend}, devices {jax.devices()}")
-    print(f"{'method':15s} {'H':>3s} {'dtype':8s} {'step median':>12s} {'step p99':>10s} {'assembly':>10s} {'QP solve':>10s} {'QP share':>9s}  (n, m)")
+    print(f"{'method':15s} {'H':>3s} {'dtype':8s} {'step median':>12s} {'step p99':>10s} {'deployed':>10s} {'dep. p99':>10s} "
+          f"{'assembly':>10s} {'QP solve':>10s} {'QP share':>9s}  (n, m)")
     for h in horizons:
         hbase = base if h is None else replace(base, **{"controller.horizon": h})
         hs = "" if h is None else f"_H{h}"
@@ -98,10 +108,12 @@ def main():
                 r = res[(method, name)]
                 share = r["qp_ms"] / r["step_ms"]
                 print(f"{method:15s} {hbase.controller.horizon:3d} {name:8s} {r['step_ms']:10.3f}ms {r['step_p99_ms']:8.3f}ms "
-                      f"{r['assemble_ms']:8.3f}ms {r['qp_ms']:8.3f}ms {100 * share:8.1f}%  ({r['n']}, {r['m']})", flush=True)
+                      f"{r['deployed_ms']:8.3f}ms {r['deployed_p99_ms']:8.3f}ms {r['assemble_ms']:8.3f}ms {r['qp_ms']:8.3f}ms {100 * share:8.1f}%  ({r['n']}, {r['m']})", flush=True)
                 out.update({
                     f"median_step_ms_{name}{suffix}": round(r["step_ms"], 4),
                     f"p99_step_ms_{name}{suffix}": round(r["step_p99_ms"], 4),
+                    f"median_deployed_step_ms_{name}{suffix}": round(r["deployed_ms"], 4),
+                    f"p99_deployed_step_ms_{name}{suffix}": round(r["deployed_p99_ms"], 4),
                     f"median_qp_ms_{name}{suffix}": round(r["qp_ms"], 4),
                     f"median_assembly_ms_{name}{suffix}": round(r["assemble_ms"], 4),
                     f"qp_share_{name}{suffix}": round(share, 3),
@@ -110,6 +122,8 @@ def main():
                 for name in ("float64", "float32"):
                     out[f"ratio_step_{methods[0]}_vs_{method}_{name}{hs}"] = round(
                         out[f"median_step_ms_{name}{hs}"] / out[f"median_step_ms_{name}{suffix}"], 3)
+                    out[f"ratio_deployed_step_{methods[0]}_vs_{method}_{name}{hs}"] = round(
+                        out[f"median_deployed_step_ms_{name}{hs}"] / out[f"median_deployed_step_ms_{name}{suffix}"], 3)
         out[f"ratio_step_vs_20ms_budget_float64{hs}"] = round(20.0 / out[f"median_step_ms_float64{hs}"], 2)
     print(json.dumps(out))
 
