@@ -101,6 +101,25 @@ class Layout:
         b, o, n, shape = self.slots[self._index[name]]
         return host[b][o:o + n].reshape(shape)
 
+    def replace_host(self, host: list[np.ndarray], values: dict) -> tuple[list[np.ndarray], set[int]]:
+        """Host buffers with the leaves named in ``values`` (dotted key path -> array, or a subtree
+        under that path) replaced: ``(buffers, touched)``, where only the touched buffers are new
+        copies (so a caller puts only those back on the device: setting one flag moves 11 booleans,
+        not the whole carry)."""
+        flat = {}
+        for name, v in values.items():
+            for path, leaf in jax.tree_util.tree_flatten_with_path(v)[0]:
+                flat[".".join([name, *(_key_name(k) for k in path)])] = leaf
+        slots = {n: self.slots[self._index[n]] for n in flat}
+        touched = {b for b, _, _, _ in slots.values()}
+        out = [h.copy() if b in touched else h for b, h in enumerate(host)]
+        for n, (b, o, size, shape) in slots.items():
+            v = np.asarray(flat[n], self.dtypes[b])
+            if v.shape != shape:
+                raise ValueError(f"packing: {n} has shape {shape}, the replacement {v.shape}")
+            out[b][o:o + size] = v.reshape(-1)
+        return out, touched
+
     @property
     def _index(self) -> dict[str, int]:
         idx = self.__dict__.get("_index_cache")

@@ -195,11 +195,12 @@ class OnlineController:
         """The next step's carry (device buffers) and, where known, their host copies."""
         self._carry, self._host, self._view = carry, host, None
 
-    def _with_state(self, view, **fields):
-        """A device carry of ``view`` (an unpacked carry) with the state's ``fields`` replaced (the
-        guard's interventions: a host repack, ~20 us, on the samples that need one)."""
-        u, st, info = view
-        return self._device(self._layout.pack_host((u, st.replace(**fields), info)))
+    def _with_state(self, carry, host, **fields) -> None:
+        """Make ``carry`` (host copies ``host``) with the controller state's ``fields`` replaced the
+        next step's carry (the guard's interventions): only the buffers holding a replaced leaf are
+        put back on the device (``has_prev``: the 11 booleans, ~10 us)."""
+        new_host, touched = self._layout.replace_host(host, {f"1.{k}": v for k, v in fields.items()})
+        self._set_carry(tuple(self._device(new_host[b]) if b in touched else a for b, a in enumerate(carry)), new_host)
 
     @property
     def critic(self) -> tuple[np.ndarray, np.ndarray]:
@@ -297,11 +298,11 @@ class OnlineController:
         obs = self._observation(clean)
         if self._carry is None:
             self._set_carry(self._device(self._init(self.params, obs)))
-        elif drop_transition or not sample_ok:
-            self._set_carry(self._with_state(self._layout.unpack_host(self._carry), has_prev=False))
         L = self._layout
         if self._host is None:
             self._host = L.host(self._carry)
+        if drop_transition or not sample_ok:
+            self._with_state(self._carry, self._host, has_prev=np.asarray(False))
         has_prev = bool(L.leaf(self._host, "1.has_prev"))
         learned = bool(self._learns and has_prev)
         out = self._call(*self._flat_params, *self._carry, *jax.tree_util.tree_leaves(obs), self.s_star, self.Z_star)
@@ -333,7 +334,7 @@ class OnlineController:
         if reasons or overridden:  # the transition out of this sample is not learned from either
             fix.update(has_prev=np.asarray(False))
         if fix:
-            self._set_carry(self._with_state(L.unpack_host(out), **fix))
+            self._with_state(out, host, **fix)
         else:
             self._set_carry(out, host)
         self.last_time = t
