@@ -126,6 +126,7 @@ class OnlineController:
             return layout.pack((zero[0], ctl.init_state(cfg_, p, o, dtype), zero[2]))
 
         self._init = jax.jit(init)
+        self._clear_flag = jax.jit(lambda buf, i: buf.at[i].set(False))  # one flag of the carry's bool buffer
         if exported is None:
             self._call = jax.jit(f)
         else:
@@ -197,9 +198,16 @@ class OnlineController:
 
     def _with_state(self, carry, host, **fields) -> None:
         """Make ``carry`` (host copies ``host``) with the controller state's ``fields`` replaced the
-        next step's carry (the guard's interventions): only the buffers holding a replaced leaf are
-        put back on the device (``has_prev``: the 11 booleans, ~10 us)."""
+        next step's carry (the guard's interventions): only the buffers holding a replaced leaf
+        change on the device. The common one, ``has_prev`` alone (every sample with a reason), is
+        one jitted element update (~16 us; a ``device_put`` of a host buffer costs ~80 us)."""
         new_host, touched = self._layout.replace_host(host, {f"1.{k}": v for k, v in fields.items()})
+        if set(fields) == {"has_prev"} and not bool(fields["has_prev"]):
+            b, o, _, _ = self._layout.slots[self._layout.names.index("1.has_prev")]
+            new = list(carry)
+            new[b] = self._clear_flag(carry[b], np.int32(o))
+            self._set_carry(tuple(new), new_host)
+            return
         self._set_carry(tuple(self._device(new_host[b]) if b in touched else a for b, a in enumerate(carry)), new_host)
 
     @property
