@@ -119,8 +119,13 @@ STEP_INFO = ("kappa", "td_delta", "qp_status", "flags", "critic_spread", "critic
 
 def _info(cstate, info) -> dict:
     spread, asym = adp.critic_health(cstate.critic, cstate.critic_eig)
-    return {"kappa": info.kappa, "td_delta": info.td_delta, "qp_status": info.qp_status, "flags": info.flags,
-            "critic_spread": spread, "critic_asym": asym}
+    return {**{k: getattr(info, k) for k in STEP_INFO[:4]}, "critic_spread": spread, "critic_asym": asym}
+
+
+def initial_carry(layout: packing.Layout, cstate) -> tuple:
+    """The deployed step's first carry: ``cstate`` with a zero command and zero diagnostics (traceable)."""
+    zero = layout.unpack(layout.zeros())
+    return layout.pack((zero[0], cstate, zero[2]))
 
 
 def deployed_step(cfg: Config, dtype, system=None):

@@ -28,7 +28,7 @@ from covg_jax.solvers import qp
 from covg_jax.sim import episode as sim  # noqa: E402
 from covg_jax.config import replace, resolve_config  # noqa: E402
 from covg_jax.model.scene import scene_from_config  # noqa: E402
-from covg_jax.bundle import deployed_step  # noqa: E402
+from covg_jax.bundle import deployed_step, initial_carry  # noqa: E402
 
 
 def calls(cfg, dtype):
@@ -48,8 +48,7 @@ def calls(cfg, dtype):
     settings = ctl.qp_settings(cfg, dtype)
     solve = jax.jit(lambda H, f, C, d: qp.solve(H, f, C, d, settings).x)
     f, _, layout, _ = deployed_step(cfg, dtype)
-    zero = layout.unpack(tuple(jnp.zeros(n, d) for n, d in zip(layout.sizes, layout.dtypes)))
-    carry = tuple(jax.device_put(layout.pack((zero[0], cs, zero[2]))))
+    carry = tuple(jax.device_put(initial_carry(layout, cs)))
     dargs = (*jax.tree_util.tree_leaves(params), *carry, *jax.tree_util.tree_leaves(obs), scene.s_star, scene.Z_star)
     return (dict(step=(step, (params, cs, obs)), deployed=(jax.jit(f), dargs), assembly=(prep, (params, cs, obs)),
                  qp=(solve, (prob.H, prob.f, prob.C, prob.d))),

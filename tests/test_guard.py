@@ -521,7 +521,7 @@ def test_guard_interventions_do_not_recompile(rig, use_function):
             obs["pixels"] = None
         oc.step(timestamp=0.05 * k, **obs)
     assert oc.status.ok
-    jitted = oc._call if use_function else oc._jit_step
+    jitted = oc._call  # the deployed step on both paths
     assert jitted._cache_size() == 1
 
 

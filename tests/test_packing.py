@@ -54,8 +54,7 @@ def test_deployed_step_equals_the_controller_step():
     x = scene.start_state
     obs, _ = sim.sense(cfg, scene, x, jnp.zeros((), dt), jax.random.PRNGKey(0))
     cs = ctl.init_state(cfg, params, obs, dt)
-    zero = L.unpack(tuple(jnp.zeros(n, d) for n, d in zip(L.sizes, L.dtypes)))
-    carry = L.pack((zero[0], cs, zero[2]))
+    carry = bundle.initial_carry(L, cs)
     assert [(a.shape, a.dtype) for a in carry] == [(a.shape, a.dtype) for a in avals[n_p:n_p + len(carry)]]
     for k in range(4):
         obs, _ = sim.sense(cfg, scene, x, jnp.asarray(k * cfg.sim.dt, dt), jax.random.PRNGKey(k))

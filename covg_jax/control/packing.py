@@ -12,6 +12,7 @@ side reads a packed tree through numpy views (``unpack_host``) without a device 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import jax
@@ -34,7 +35,7 @@ class Layout:
         """The layout of ``tree`` (its leaves' shapes and dtypes; values are not read)."""
         with_paths, treedef = jax.tree_util.tree_flatten_with_path(tree)
         leaves = [leaf for _, leaf in with_paths]
-        names = tuple(".".join(_key_name(k) for k in path) for path, _ in with_paths)
+        names = tuple(jax.tree_util.keystr(path, simple=True, separator=".") for path, _ in with_paths)
         dtypes: list[np.dtype] = []
         sizes: list[int] = []
         slots = []
@@ -52,6 +53,10 @@ class Layout:
 
     def avals(self) -> list[jax.ShapeDtypeStruct]:
         return [jax.ShapeDtypeStruct((n,), dt) for n, dt in zip(self.sizes, self.dtypes)]
+
+    def zeros(self) -> tuple[jax.Array, ...]:
+        """Buffers of zeros (traceable): the template tree's leaves all zero after :meth:`unpack`."""
+        return tuple(jnp.zeros(n, dt) for n, dt in zip(self.sizes, self.dtypes))
 
     def _check(self, tree) -> list:
         leaves, treedef = jax.tree_util.tree_flatten(tree)
@@ -82,17 +87,16 @@ class Layout:
         return jax.tree_util.tree_unflatten(self.treedef, leaves)
 
     def unpack_host(self, bufs):
-        """The tree from host copies of its buffers: numpy views into them (read-only)."""
-        host = [np.asarray(a) for a in bufs]
-        self._check_bufs(host)
-        for h in host:
-            h.flags.writeable = False  # a copy or a read-only view already; the views inherit it
+        """The tree from host copies of its buffers (:meth:`host`): numpy views into them (read-only)."""
+        host = self.host(bufs)
         return jax.tree_util.tree_unflatten(self.treedef, [host[b][o:o + n].reshape(shape) for b, o, n, shape in self.slots])
 
     def host(self, bufs) -> list[np.ndarray]:
-        """Host copies of the buffers (read-only), for :meth:`leaf`."""
+        """Read-only host copies of the buffers (no copy of host buffers), for :meth:`leaf`."""
         host = [np.asarray(a) for a in bufs]
         self._check_bufs(host)
+        for h in host:
+            h.flags.writeable = False  # a device buffer's copy is read-only already; the views inherit it
         return host
 
     def leaf(self, host: list[np.ndarray], name: str) -> np.ndarray:
@@ -109,7 +113,8 @@ class Layout:
         flat = {}
         for name, v in values.items():
             for path, leaf in jax.tree_util.tree_flatten_with_path(v)[0]:
-                flat[".".join([name, *(_key_name(k) for k in path)])] = leaf
+                sub = jax.tree_util.keystr(path, simple=True, separator=".")
+                flat[f"{name}.{sub}" if sub else name] = leaf
         slots = {n: self.slots[self._index[n]] for n in flat}
         touched = {b for b, _, _, _ in slots.values()}
         out = [h.copy() if b in touched else h for b, h in enumerate(host)]
@@ -118,23 +123,15 @@ class Layout:
             if v.shape != shape:
                 raise ValueError(f"packing: {n} has shape {shape}, the replacement {v.shape}")
             out[b][o:o + size] = v.reshape(-1)
+        for b in touched:
+            out[b].flags.writeable = False
         return out, touched
 
-    @property
-    def _index(self) -> dict[str, int]:
-        idx = self.__dict__.get("_index_cache")
-        if idx is None:
-            idx = {nm: i for i, nm in enumerate(self.names)}
-            object.__setattr__(self, "_index_cache", idx)
-        return idx
+    @cached_property
+    def _index(self) -> dict[str, int]:  # leaf name -> leaf number (cached_property writes __dict__: frozen is fine)
+        return {nm: i for i, nm in enumerate(self.names)}
 
     def _check_bufs(self, bufs) -> None:
         if len(bufs) != len(self.dtypes) or any(tuple(np.shape(a)) != (n,) for a, n in zip(bufs, self.sizes)):
             raise ValueError(f"packing: expected buffers of sizes {self.sizes}, got {[np.shape(a) for a in bufs]}")
 
-
-def _key_name(k) -> str:
-    for attr in ("name", "key", "idx"):
-        if hasattr(k, attr):
-            return str(getattr(k, attr))
-    return str(k)

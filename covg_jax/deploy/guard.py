@@ -348,6 +348,9 @@ def target_azimuth(cfg: Config, state: np.ndarray, s: np.ndarray, visible: np.nd
     return math.atan2(sa * b0 + ca * b1, ca * b0 - sa * b1)
 
 
+CRITIC_ASYM_MAX = 1e-6  # a log-critic's largest |L - L^T| relative to max(1, max|L|)
+
+
 def critic_ok(L_risk: np.ndarray, L_safe: np.ndarray, g: GuardSettings, log_eigs: np.ndarray | None = None) -> bool:
     """Both log-critics finite, symmetric, and with eigenvalue spread <= ``log_eig_span_max``
     (so ``P = expm(L)`` is SPD with condition number <= exp(span)). ``log_eigs`` (2, n): the
@@ -356,7 +359,7 @@ def critic_ok(L_risk: np.ndarray, L_safe: np.ndarray, g: GuardSettings, log_eigs
     per log (the online step's guard, ~0.1 ms a sample)."""
     for i, L in enumerate((L_risk, L_safe)):
         L = np.asarray(L, np.float64)
-        if not np.all(np.isfinite(L)) or np.max(np.abs(L - L.T)) > 1e-6 * max(1.0, np.max(np.abs(L))):
+        if not np.all(np.isfinite(L)) or np.max(np.abs(L - L.T)) > CRITIC_ASYM_MAX * max(1.0, np.max(np.abs(L))):
             return False
         w = np.linalg.eigvalsh(0.5 * (L + L.T)) if log_eigs is None else np.asarray(log_eigs[i], np.float64)
         if not np.all(np.isfinite(w)) or np.max(w) - np.min(w) > g.log_eig_span_max:
@@ -368,4 +371,4 @@ def critic_stats_ok(spread, asym, g: GuardSettings) -> bool:
     """:func:`critic_ok`'s verdict from ``adp.critic_health`` (the deployed step's ``critic_spread``
     and ``critic_asym``, computed on the device: two scalars compared instead of ~15 numpy calls
     per sample; a NaN fails both comparisons)."""
-    return bool(float(spread) <= g.log_eig_span_max and float(asym) <= 1e-6)
+    return bool(float(spread) <= g.log_eig_span_max and float(asym) <= CRITIC_ASYM_MAX)

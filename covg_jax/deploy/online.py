@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from covg_jax.bundle import STEP_INFO, BundleError, deployed_step, load_bundle, load_function, read_manifest
+from covg_jax.bundle import STEP_INFO, BundleError, deployed_step, initial_carry, load_bundle, load_function, read_manifest
 from covg_jax.config import Config
 from covg_jax.control import adp, controller as ctl
 from covg_jax.deploy import guard
@@ -117,16 +117,12 @@ class OnlineController:
         # argument keeps its kind (committed device array or numpy) from call to call, so the
         # jitted call never recompiles (the guard's replacements are put on the device too).
         self._dev = jax.devices()[0]
+        # a host buffer to the device as a committed array: a jitted copy (~13 us; device_put ~80-120 us)
+        self._put = jax.jit(lambda buf: buf, out_shardings=jax.sharding.SingleDeviceSharding(self._dev))
         f, avals, self._layout, _ = deployed_step(cfg, self.dtype, None if exported is not None else self.system)
         self._flat_params = [self._device(a) for a in jax.tree_util.tree_leaves(self.params)]
         layout, cfg_, dtype = self._layout, cfg, self.dtype
-
-        def init(p, o):  # the first carry: the initial state, zero command and diagnostics
-            zero = layout.unpack(tuple(jnp.zeros(n, d) for n, d in zip(layout.sizes, layout.dtypes)))
-            return layout.pack((zero[0], ctl.init_state(cfg_, p, o, dtype), zero[2]))
-
-        self._init = jax.jit(init)
-        self._clear_flag = jax.jit(lambda buf, i: buf.at[i].set(False))  # one flag of the carry's bool buffer
+        self._init = jax.jit(lambda p, o: initial_carry(layout, ctl.init_state(cfg_, p, o, dtype)))
         if exported is None:
             self._call = jax.jit(f)
         else:
@@ -136,7 +132,6 @@ class OnlineController:
                                   f"step {len(avals)} of other shapes or dtypes (its controller state changed since the bundle was written): "
                                   "re-serialize it with `python -m covg_jax.bundle refresh BUNDLE`")
             self._call = jax.jit(exported.call)
-        self._jit_step = self._call
         self.reset()
 
     def _device(self, tree):
@@ -187,10 +182,14 @@ class OnlineController:
         if self._carry is None:
             return None
         if self._view is None:
-            if self._host is None:
-                self._host = self._layout.host(self._carry)
-            self._view = self._layout.unpack_host(self._host)
+            self._view = self._layout.unpack_host(self._host_copy())
         return self._view[1]
+
+    def _host_copy(self) -> list[np.ndarray]:
+        """Host copies of the carry's buffers (fetched once per carry)."""
+        if self._host is None:
+            self._host = self._layout.host(self._carry)
+        return self._host
 
     def _set_carry(self, carry, host=None) -> None:
         """The next step's carry (device buffers) and, where known, their host copies."""
@@ -198,17 +197,10 @@ class OnlineController:
 
     def _with_state(self, carry, host, **fields) -> None:
         """Make ``carry`` (host copies ``host``) with the controller state's ``fields`` replaced the
-        next step's carry (the guard's interventions): only the buffers holding a replaced leaf
-        change on the device. The common one, ``has_prev`` alone (every sample with a reason), is
-        one jitted element update (~16 us; a ``device_put`` of a host buffer costs ~80 us)."""
+        next step's carry (the guard's interventions): only the buffers holding a replaced leaf go
+        back to the device (``has_prev``, cleared on every sample with a reason: the 11 booleans)."""
         new_host, touched = self._layout.replace_host(host, {f"1.{k}": v for k, v in fields.items()})
-        if set(fields) == {"has_prev"} and not bool(fields["has_prev"]):
-            b, o, _, _ = self._layout.slots[self._layout.names.index("1.has_prev")]
-            new = list(carry)
-            new[b] = self._clear_flag(carry[b], np.int32(o))
-            self._set_carry(tuple(new), new_host)
-            return
-        self._set_carry(tuple(self._device(new_host[b]) if b in touched else a for b, a in enumerate(carry)), new_host)
+        self._set_carry(tuple(self._put(new_host[b]) if b in touched else a for b, a in enumerate(carry)), new_host)
 
     @property
     def critic(self) -> tuple[np.ndarray, np.ndarray]:
@@ -307,11 +299,9 @@ class OnlineController:
         if self._carry is None:
             self._set_carry(self._device(self._init(self.params, obs)))
         L = self._layout
-        if self._host is None:
-            self._host = L.host(self._carry)
         if drop_transition or not sample_ok:
-            self._with_state(self._carry, self._host, has_prev=np.asarray(False))
-        has_prev = bool(L.leaf(self._host, "1.has_prev"))
+            self._with_state(self._carry, self._host_copy(), has_prev=np.asarray(False))
+        has_prev = bool(L.leaf(self._host_copy(), "1.has_prev"))
         learned = bool(self._learns and has_prev)
         out = self._call(*self._flat_params, *self._carry, *jax.tree_util.tree_leaves(obs), self.s_star, self.Z_star)
         host = L.host(out)  # the hot path reads the few leaves it needs (the whole tree on demand: state)
