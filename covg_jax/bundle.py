@@ -140,8 +140,11 @@ def deployed_step(cfg: Config, dtype, system=None):
     lo, to = jax.tree_util.tree_flatten(obs)
     n_p, n_o = len(lp), len(lo)
     s_star, Z_star = jnp.zeros(8, dtype), jnp.zeros(4, dtype)
-    info = jax.eval_shape(lambda p, c, o: _info(*ctl.step(cfg, p, c, o, s_star, Z_star)[1:]), params, cstate, obs)
-    carry = (jnp.zeros(4, dtype), cstate, {k: jnp.zeros(a.shape, a.dtype) for k, a in info.items()})
+    # the diagnostics are scalars: the status and flags int32, the rest in the controller's dtype
+    # (declared, not traced: tracing the step for them cost 1-4 s per controller built; Layout.pack
+    # refuses a leaf of another shape)
+    info = {k: jnp.zeros((), jnp.int32 if k in ("qp_status", "flags") else dtype) for k in STEP_INFO}
+    carry = (jnp.zeros(4, dtype), cstate, info)
     layout = packing.Layout.of(carry)
     nb = len(layout.sizes)
 

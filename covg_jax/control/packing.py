@@ -68,7 +68,9 @@ class Layout:
         """The buffers of ``tree`` (traceable)."""
         leaves = self._check(tree)
         parts: list[list] = [[] for _ in self.dtypes]
-        for leaf, (b, _, _, _) in zip(leaves, self.slots):
+        for leaf, name, (b, _, _, shape) in zip(leaves, self.names, self.slots):
+            if tuple(np.shape(leaf)) != shape:
+                raise ValueError(f"packing: {name} has shape {np.shape(leaf)}, the layout's {shape}")
             parts[b].append(jnp.ravel(jnp.asarray(leaf, self.dtypes[b])))
         return tuple(jnp.concatenate(p) if p else jnp.zeros((0,), dt) for p, dt in zip(parts, self.dtypes))
 
