@@ -36,7 +36,7 @@ def main() -> int:
         rows = []
         for i in range(16):
             st, m = upd(st, tb)
-            v = val(st["params"], val_slots, jax.random.PRNGKey(tc.val_seed + 104729)) if (i + 1) % 4 == 0 else None
+            v = val(st["params"], val_slots) if (i + 1) % 4 == 0 else None
             L = np.asarray(st["params"].critic.L_risk)
             rows.append({"update": i + 1, "loss": float(m["loss"]), "cond_risk": float(m["cond_risk"]),
                          "max_eig_L_risk": float(np.linalg.eigvalsh(L).max()), "val_td": None if v is None else float(v["td_loss"])})

@@ -139,3 +139,49 @@ def test_both_stages_resume_equals_uninterrupted_and_rbf_moves(tmp_path):
     init = ctl.init_params(cfg, jnp.float64).rbf
     assert not np.allclose(np.asarray(full["params"].rbf.weights), np.asarray(init.weights))  # the gradient through the QP moved the map
     assert full["stages"]["rbf"]["last"]["grad_norm"] > 0 and not full["stages"]["rbf"]["last"]["skipped"]
+
+
+def test_training_window_is_the_sweeps_episode_with_faults():
+    """Training and sweeps run the same step: a window of training steps started from a buffered
+    carry is the same steps of the sweep's episode of that scene (`sim.rollout`, the scan body
+    `sim.episode_fns` that `covg sweep` runs), with the config's faults realised per episode as
+    the sweep realises them (latency, gain error, slip, pixel noise, dropouts, spurious returns,
+    intrinsics and depth errors), to round-off in float64."""
+    from covg_jax.config import replace
+    from covg_jax.sim import episode as sim, faults as flt
+    from covg_jax.sim.sweep import make_scenes
+
+    cfg, tc, _ = tiny()
+    cfg = replace(cfg, **{
+        "faults.pixel_noise_std": 1.0, "faults.feature_dropout_prob": 0.05, "faults.lidar_dropout_prob": 0.02,
+        "faults.lidar_spurious_prob": 0.01, "faults.actuator_delay_steps": 1.0, "faults.actuator_gain_error": 0.1,
+        "faults.wheel_slip": 0.1, "faults.intrinsics_error": 0.03, "faults.depth_error": 0.1})
+    tc = dataclasses.replace(tc, collect_steps=12, collect_stride=4)
+    dtype = jnp.float64
+    params = ctl.init_params(cfg, dtype)
+    scenes = make_scenes(cfg, 2, 5, False, dtype)
+    key = jax.random.PRNGKey(3)
+    buf = train.collect_buffer(cfg, tc, params, scenes, key)
+    chunks = tc.collect_steps // tc.collect_stride
+    assert buf.x.shape[0] == 2 * chunks and buf.faults is not None and len(buf.carry) == 5  # the delay buffer rides along
+    keys, faults = train.episode_keys_and_faults(cfg, key, 2, dtype)
+    i, j, window = 1, 0, 6  # scene 1's carry after the first stride, then 6 training steps
+    slot = jax.tree_util.tree_map(lambda a: jnp.asarray(a[i * chunks + j: i * chunks + j + 1]), buf)
+    k0 = int(slot.k[0])
+    assert k0 == (j + 1) * tc.collect_stride
+    one = lambda tree: jax.tree_util.tree_map(lambda a: a[i], tree)  # noqa: E731
+    traj, _ = sim.rollout(flt.strip(cfg), params, one(scenes), keys[i], k0 + window, one(faults))
+    np.testing.assert_allclose(np.asarray(slot.x[0]), np.asarray(traj.states[k0]), rtol=0, atol=1e-12)
+    end, outs = train.run_windows(cfg, tc, params, slot, window, 1)
+    sl = slice(k0, k0 + window)
+    np.testing.assert_allclose(np.asarray(end.x[0]), np.asarray(traj.states[k0 + window]), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(outs.clearance[0]), np.asarray(traj.clearance[k0 + 1: k0 + window + 1]), rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(outs.active[0]), np.asarray(traj.active[sl]))
+    assert np.all(np.asarray(outs.active[0]))  # the episode runs through the window
+    np.testing.assert_array_equal(np.asarray(outs.all_visible[0]), np.all(np.asarray(traj.visible[k0 + 1: k0 + window + 1]), axis=-1))
+    rms = np.sqrt(np.mean((np.asarray(traj.s[k0 + 1: k0 + window + 1]) - np.asarray(sim.faulted_scene(cfg, one(faults), one(scenes)).s_star)) ** 2, -1))
+    np.testing.assert_allclose(np.asarray(outs.rms_px[0]), rms, rtol=0, atol=1e-9)
+    # the effort term is the command the episode logged (its u), not the faulted input it applied
+    u = np.asarray(traj.u[sl])
+    np.testing.assert_allclose(np.asarray(outs.costs[0, :, 3]), np.sum(np.asarray(cfg.controller.r) * u * u, -1), rtol=1e-9, atol=1e-12)
+    assert np.any(np.abs(np.asarray(traj.u_applied[sl]) - u) > 1e-6)  # the faults did act on the plant

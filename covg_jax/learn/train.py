@@ -16,18 +16,23 @@ Two stages (``train.mode``: ``critic`` = stage 1 only, ``both`` = stage 1 then s
        J = w_track |s - s*|^2 / ps^2 + w_clear relu(margin - clearance)^2
            + w_fov sum relu(border - distance to the image edge)^2 / ps^2 + w_effort u^T R u
 
-   The lidar scan enters the window as data (``stop_gradient``): ray casting is piecewise smooth
-   in the pose and its derivative jumps where a beam changes edge; the clearance term is the true,
-   differentiable footprint distance.
+   The lidar scan enters the window as data (``stop_gradient`` in the episode body): ray casting
+   is piecewise smooth in the pose and its derivative jumps where a beam changes edge; the
+   clearance term is the true, differentiable footprint distance.
 
 States: a full closed-loop rollout of 600 steps per update is far too slow on a CPU, so each
 stage draws its windows from a *start buffer*: ``collect_scenes`` training scenes are rolled out
 for ``collect_steps`` steps with the initial parameters (``lax.map`` over scenes, ``lax.scan`` over
-time) and the full closed-loop carry (plant state, controller state, observation) is recorded every
-``collect_stride`` steps. An update samples ``batch`` carries (one slot each), sets each slot's
-critic to the current one, and runs ``window`` closed-loop steps from there. A validation buffer is
-collected the same way from validation scenes drawn from a disjoint seed; validation runs fixed
-windows from it (objective, TD loss, collision / FOV rates).
+time) and the full closed-loop carry of the sweeps' own episode loop (``sim.episode_fns``: plant
+state, controller state, observation, events, the actuator delay buffer under faults) is recorded
+every ``collect_stride`` steps with the episode's key, faults and step. An update samples
+``batch`` carries (one slot each), sets each slot's critic to the current one, and runs ``window``
+steps of the episode's scan body from there: the sweep's faults path (the config's ``faults``
+section, realised per episode as ``covg sweep`` does: domain randomization), its sensor and
+actuator draws and its termination rules (an episode that ended, by success, collision, loss or
+stall, is inactive). A validation buffer is collected the same way from validation scenes drawn
+from a disjoint seed; validation runs fixed windows from it (objective, TD loss, collision / FOV
+rates).
 
 Everything random comes from ``train.seed`` (update keys), ``train.train_seed`` and
 ``train.val_seed`` (scenes), so a run is reproducible and ``--resume`` reproduces an uninterrupted
@@ -224,14 +229,37 @@ def load_train_config(path: str | Path) -> tuple[Config, TrainConfig, dict]:
 
 @struct.dataclass
 class Slot:
-    """One closed-loop carry: everything needed to continue an episode (a batch has a leading axis)."""
+    """One closed-loop carry of the sweeps' own episode loop (:func:`sim.episode_fns`): everything
+    needed to continue an episode from global step ``k`` (a batch has a leading axis). A window
+    of training steps from it is the same steps of the sweep's episode of ``(scene, key,
+    faults)``: the same sensor and actuator draws, faults path and termination rules."""
 
-    scene: Scene
-    x: Array  # (5,) plant state
-    cstate: ctl.ControllerState
-    obs: ctl.Observation
-    t: Array  # () time since the episode start (s)
-    alive: Array  # () bool: no collision, some feature visible
+    scene: Scene  # the episode's scene (s* the taught one under an intrinsics error: sim.faulted_scene)
+    key: Array  # the episode key (its per-step draws, as in the sweep)
+    faults: Any  # faults.FaultParams of the episode, or None (the fault-free program)
+    carry: tuple  # (x, ControllerState, Observation, Events[, the actuator delay buffer])
+    k: Array  # () int32: the global step of the carry
+
+    @property
+    def x(self) -> Array:
+        return self.carry[0]
+
+    @property
+    def cstate(self) -> ctl.ControllerState:
+        return self.carry[1]
+
+    @property
+    def alive(self) -> Array:
+        """The episode still runs (its events not done: no collision, loss, stall or success end)."""
+        return ~self.carry[3].done
+
+    def with_cstate(self, cstate: ctl.ControllerState) -> "Slot":
+        return self.replace(carry=(self.carry[0], cstate) + tuple(self.carry[2:]))
+
+    def with_alive(self, alive: Array) -> "Slot":
+        """The slots where ``alive`` is False made dead: done, so frozen and inactive."""
+        ev = self.carry[3]
+        return self.replace(carry=tuple(self.carry[:3]) + (ev.replace(done=ev.done | ~alive),) + tuple(self.carry[4:]))
 
 
 @struct.dataclass
@@ -259,32 +287,24 @@ def closed_loop_costs(cfg: Config, s: Array, s_star: Array, clearance: Array, u:
     return jnp.stack([track, clear, fov, effort])
 
 
-def slot_step(cfg: Config, tc: TrainConfig, params: ctl.ControllerParams, slot: Slot, key: Array) -> tuple[Slot, StepOut]:
-    """One closed-loop step (controller, plant, sensors) of one slot; frozen once not alive."""
+def slot_window(cfg: Config, tc: TrainConfig, params, slot: Slot, steps: int) -> tuple[Slot, StepOut]:
+    """``steps`` closed-loop steps of one slot: the scan body of the sweep's episode
+    (:func:`sim.episode_fns`, episode length ``sim.steps``) from the slot's carry at its step;
+    returns ``(slot', StepOut stacked)``. A step after the episode ended is inactive (frozen)."""
     sc = slot.scene
-    active = slot.alive
-    u, cs1, _ = ctl.step(cfg, params, slot.cstate, slot.obs, sc.s_star, sc.Z_star)
-    u = jnp.where(active, u, 0.0)
-    x1 = jnp.where(active, sim.plant_step(cfg, slot.x, u), slot.x)
-    t1 = slot.t + cfg.sim.dt
-    obs1, proj1 = sim.sense(cfg, sc, x1, t1, key)
-    obs1 = obs1.replace(lidar=jax.lax.stop_gradient(obs1.lidar))
-    clr = sim.true_clearance(cfg, sc, x1)
-    costs = closed_loop_costs(cfg, proj1.s, sc.s_star, clr, u, tc.clearance_margin)
-    cs = slot.cstate
-    tr = adp.Transition(e=cs.e_prev, kappa=cs.kappa_prev, cost=cs.cost_prev, e_next=cs1.e_prev, kappa_next=cs1.kappa_prev)
-    alive1 = active & (clr >= 0) & jnp.any(proj1.visible)
-    keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, old)  # noqa: E731
-    new = Slot(scene=sc, x=x1, cstate=keep(cs1, cs), obs=keep(obs1, slot.obs), t=jnp.where(active, t1, slot.t), alive=alive1)
-    out = StepOut(active=active, transition=tr, td_valid=active & cs.has_prev, costs=costs, clearance=clr,
-                  all_visible=jnp.all(proj1.visible), rms_px=sim.rms_px(proj1.s, sc.s_star))
-    return new, out
+    body = sim.episode_fns(cfg, params, sc, slot.key, cfg.sim.steps, faults=slot.faults)[1]
 
+    def step(carry, k):
+        new, out = body(carry, k)
+        _, s1, vis1, u, clr, active, _, _, _ = out
+        cs, cs1 = carry[1], new[1]
+        tr = adp.Transition(e=cs.e_prev, kappa=cs.kappa_prev, cost=cs.cost_prev, e_next=cs1.e_prev, kappa_next=cs1.kappa_prev)
+        return new, StepOut(active=active, transition=tr, td_valid=active & cs.has_prev,
+                            costs=closed_loop_costs(cfg, s1, sc.s_star, clr, u, tc.clearance_margin), clearance=clr,
+                            all_visible=jnp.all(vis1), rms_px=sim.rms_px(s1, sc.s_star))
 
-def slot_window(cfg: Config, tc: TrainConfig, params, slot: Slot, key: Array, steps: int):
-    """``steps`` closed-loop steps of one slot (``lax.scan``); returns ``(slot', StepOut stacked)``."""
-    keys = jax.random.split(key, steps)
-    return jax.lax.scan(lambda s, k: slot_step(cfg, tc, params, s, k), slot, keys)
+    carry, outs = jax.lax.scan(step, slot.carry, slot.k + jnp.arange(steps, dtype=jnp.int32))
+    return slot.replace(carry=carry, k=slot.k + steps), outs
 
 
 def _map(f, xs, batch: int):
@@ -292,21 +312,30 @@ def _map(f, xs, batch: int):
     return jax.lax.map(f, xs, batch_size=max(1, min(batch, n)))
 
 
+def episode_keys_and_faults(cfg: Config, key: Array, n: int, dtype):
+    """The episode keys of ``n`` scenes from ``key`` and their faults (``cfg.faults`` realised
+    per episode as the sweeps do, ``faults.for_config``; None without a faults section)."""
+    from covg_jax.sim import faults as flt
+
+    keys = jax.random.split(key, n)
+    return keys, flt.for_config(cfg, keys, dtype)
+
+
 def initial_slots(cfg: Config, params, scenes: Scene, key: Array) -> Slot:
-    """Episode starts of a batch of scenes (t = 0)."""
-    return _initial_slots(cfg, params, scenes, jax.random.split(key, scenes.start_state.shape[0]))
+    """Episode starts of a batch of scenes (step 0), with the episode keys and faults of ``key``
+    (:func:`episode_keys_and_faults`)."""
+    keys, faults = episode_keys_and_faults(cfg, key, scenes.start_state.shape[0], scenes.start_state.dtype)
+    return _initial_slots(cfg, params, scenes, keys, faults)
 
 
-def _initial_slots(cfg: Config, params, scenes: Scene, keys: Array) -> Slot:
-    dtype = scenes.start_state.dtype
+def _initial_slots(cfg: Config, params, scenes: Scene, keys: Array, faults) -> Slot:
+    def one(sc, k, fp):
+        if fp is not None:
+            sc = sim.faulted_scene(cfg, fp, sc)
+        _, carry = sim.episode_fns(cfg, params, sc, k, cfg.sim.steps, faults=fp)[0]()
+        return Slot(scene=sc, key=k, faults=fp, carry=carry, k=jnp.zeros((), jnp.int32))
 
-    def one(sc, k):
-        obs, proj = sim.sense(cfg, sc, sc.start_state, jnp.zeros((), dtype), k)
-        cs = ctl.init_state(cfg, params, obs, dtype)
-        alive = sc.valid & jnp.any(proj.visible) & (sim.true_clearance(cfg, sc, sc.start_state) >= 0)
-        return Slot(scene=sc, x=sc.start_state, cstate=cs, obs=obs, t=jnp.zeros((), dtype), alive=alive)
-
-    return jax.vmap(one)(scenes, keys)
+    return jax.vmap(one)(scenes, keys, faults)
 
 
 # --------------------------------------------------------------------------------------------
@@ -356,26 +385,23 @@ def _collect_fn(cfg: Config, tc: TrainConfig, mesh):
     def run(params, scenes, key):
         n = scenes.start_state.shape[0]
         m = padded(n, mesh.size)
-        k_init = jax.random.split(key, n)
-        k_run = jax.random.split(jax.random.fold_in(key, 1), n)
-        (scenes, k_init, k_run), valid = pad_dead((scenes, k_init, k_run), scenes.valid, m)
+        keys, faults = episode_keys_and_faults(cfg, key, n, scenes.start_state.dtype)
+        (scenes, keys, faults), valid = pad_dead((scenes, keys, faults), scenes.valid, m)
         scenes = scenes.replace(valid=valid)
 
-        def per_scene(p, sk):
-            slot, k = sk
-
-            def chunk(s, kk):
-                s, _ = slot_window(cfg, tc, p, s, kk, tc.collect_stride)
+        def per_scene(p, slot):
+            def chunk(s, _):
+                s, _ = slot_window(cfg, tc, p, s, tc.collect_stride)
                 return s, s
 
-            _, rec = jax.lax.scan(chunk, slot, jax.random.split(k, chunks))
+            _, rec = jax.lax.scan(chunk, slot, None, length=chunks)
             return rec  # (chunks, ...)
 
         def local(p, x):
-            sc, ki, kr = x
-            return _map(lambda sk: per_scene(p, sk), (_initial_slots(cfg, p, sc, ki), kr), cfg.sim.map_batch)
+            sc, ks, fs = x
+            return _map(lambda sl: per_scene(p, sl), _initial_slots(cfg, p, sc, ks, fs), cfg.sim.map_batch)
 
-        return over_slots(local, mesh)(params, (scenes, k_init, k_run))
+        return over_slots(local, mesh)(params, (scenes, keys, faults))
 
     return jax.jit(run)
 
@@ -403,19 +429,19 @@ def with_critic(slots: Slot, critic: adp.CriticParams) -> Slot:
     n = slots.x.shape[0]
     # the carried eigendecomposition with it (ctl.with_critic): the step's P is that of ``critic``
     c, eig = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), (critic, adp.critic_eig(critic)))
-    return slots.replace(cstate=slots.cstate.replace(critic=c, critic_eig=eig))
+    return slots.with_cstate(slots.cstate.replace(critic=c, critic_eig=eig))
 
 
-def run_windows(cfg: Config, tc: TrainConfig, params, slots: Slot, key: Array, steps: int, batch: int, mesh=None):
+def run_windows(cfg: Config, tc: TrainConfig, params, slots: Slot, steps: int, batch: int, mesh=None):
     """``steps`` closed-loop steps of every slot, the slots split over ``mesh`` (default: every
     device of every process) and padded with dead slots to a multiple of its size: the outputs
-    have ``padded(n, mesh.size)`` entries, the padding inactive."""
+    have ``padded(n, mesh.size)`` entries, the padding inactive. The draws are the episodes' own
+    (the slots' keys and steps), as in the sweep."""
     mesh = sim.scene_mesh() if mesh is None else mesh
     n = slots.x.shape[0]
-    keys = jax.random.split(key, n)
-    (slots, keys), alive = pad_dead((slots, keys), slots.alive, padded(n, mesh.size))
-    slots = slots.replace(alive=alive)
-    return sharded_map(lambda p, sk: slot_window(cfg, tc, p, sk[0], sk[1], steps), mesh, params, (slots, keys), batch)
+    (slots,), alive = pad_dead((slots,), slots.alive, padded(n, mesh.size))
+    slots = slots.with_alive(alive)
+    return sharded_map(lambda p, sl: slot_window(cfg, tc, p, sl, steps), mesh, params, slots, batch)
 
 
 def td_loss_masked(critic: adp.CriticParams, target: adp.CriticParams, tr: adp.Transition, mask: Array, gamma: float) -> Array:
@@ -487,10 +513,10 @@ def _critic_update_fn(cfg: Config, tc: TrainConfig):
     gamma = cfg.controller.adp.gamma
 
     def update(state, buffer):
-        key, k_sample, k_run = jax.random.split(state["key"], 3)
+        key, k_sample, _ = jax.random.split(state["key"], 3)  # (the third key drew window noise before the windows ran the episodes' own)
         params = state["params"]
         slots = with_critic(sample_slots(buffer, k_sample, tc.critic_batch), params.critic)
-        _, outs = run_windows(cfg, tc, params, slots, k_run, tc.critic_window, cfg.sim.map_batch)
+        _, outs = run_windows(cfg, tc, params, slots, tc.critic_window, cfg.sim.map_batch)
         flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), outs)
         tr, mask = jax.lax.stop_gradient(flat.transition), flat.td_valid
         target = state["target"]
@@ -532,13 +558,13 @@ def _rbf_update_fn(cfg: Config, tc: TrainConfig):
     opt = rbf_optimizer(tc)
 
     def update(state, buffer):
-        key, k_sample, k_run = jax.random.split(state["key"], 3)
+        key, k_sample, _ = jax.random.split(state["key"], 3)  # (the third key drew window noise before the windows ran the episodes' own)
         params = state["params"]
         slots = with_critic(sample_slots(buffer, k_sample, tc.rbf_batch), params.critic)
 
         def loss_fn(rbf):
             p = params.replace(rbf=rbf)
-            _, outs = run_windows(cfg, tc, p, slots, k_run, tc.rbf_window, cfg.sim.map_batch)
+            _, outs = run_windows(cfg, tc, p, slots, tc.rbf_window, cfg.sim.map_batch)
             obj, terms = objective(tc, outs)
             return obj, terms
 
@@ -563,9 +589,9 @@ def _rbf_update_fn(cfg: Config, tc: TrainConfig):
 def _validate_fn(cfg: Config, tc: TrainConfig):
     gamma = cfg.controller.adp.gamma
 
-    def val(params, slots, key):
+    def val(params, slots):
         slots = with_critic(slots, params.critic)
-        _, outs = run_windows(cfg, tc, params, slots, key, tc.val_window, cfg.sim.map_batch)
+        _, outs = run_windows(cfg, tc, params, slots, tc.val_window, cfg.sim.map_batch)
         return window_metrics(tc, params.critic, outs, gamma, windows=slots.x.shape[0])
 
     return jax.jit(val)
@@ -812,7 +838,6 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
         train_buf = dist.replicate(train_buf, mesh)
         update = (_critic_update_fn if stage == "critic" else _rbf_update_fn)(cfg, tc)
         validate = _validate_fn(cfg, tc)
-        val_key = dist.replicate(jax.random.PRNGKey(tc.val_seed + 104729), mesh)
         bar = None
         if progress and writer:
             from tqdm import tqdm
@@ -840,7 +865,7 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
         dist.on_lost(lambda missing: _save_after_loss(missing, stage, state, saved, checkpoint))  # noqa: B023
         try:
             if start == 0 and n_updates > 0 and (stop_after is None or done_updates < stop_after):  # the starting point of the curves
-                last_val = _host(validate(state["params"], val_slots, val_key))
+                last_val = _host(validate(state["params"], val_slots))
                 rows.append({"update": 0, **{f"val_{k}": v for k, v in last_val.items()}, "wall_s": time.perf_counter() - t0})
             for i in range(start, n_updates):
                 if stop_after is not None and done_updates >= stop_after:
@@ -854,7 +879,7 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
                 row = {"update": i + 1, **m, "wall_s": time.perf_counter() - t0}
                 rows.append(row)
                 if (i + 1) % tc.val_every == 0 or i + 1 == n_updates:
-                    last_val = _host(validate(state["params"], val_slots, val_key))
+                    last_val = _host(validate(state["params"], val_slots))
                     row.update({f"val_{k}": v for k, v in last_val.items()})
                 if (i + 1) % tc.checkpoint_every == 0 or i + 1 == n_updates:
                     checkpoint(state)

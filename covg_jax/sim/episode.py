@@ -240,7 +240,7 @@ def end_reason(ev: Events, near_goal: Array, corridor_margin: Array, blocked_dis
     return r.astype(jnp.int32)
 
 
-def _episode_fns(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int, controller_step=None,
+def episode_fns(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int, controller_step=None,
                  faults=None):
     """``(init, body)`` of one episode of ``steps`` steps: ``init() -> (head, carry)`` senses at
     t = 0 and initialises the controller and events; ``body(carry, k) -> (carry, out)`` is the
@@ -253,7 +253,11 @@ def _episode_fns(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: A
     :func:`faulted_scene`): sensing faults in :func:`sense`; the controller is given the biased
     depths (Z* and its initial estimate); the plant applies ``faults.actuate`` (delay buffer in the
     carry, gain mismatch, wheel slip) to the command, and the stall event sees the realised speed.
-    Without ``faults`` the program is exactly the fault-free one."""
+    Without ``faults`` the program is exactly the fault-free one.
+
+    The one closed loop of the project: the sweeps scan ``body`` over whole episodes and the
+    training windows (``learn/train.py``) over a few steps from a buffered carry, so both see the
+    same faults path and termination rules."""
     from covg_jax.control import controllers
 
     dtype = scene.start_state.dtype
@@ -308,6 +312,10 @@ def _episode_fns(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: A
         cs_new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), cs_new, cs)
         t1 = (k + 1).astype(dtype) * cfg.sim.dt
         obs1, proj1 = sense(cfg, scene, x1, t1, keys[jnp.minimum(k + 1, steps)], faults, sy)
+        # the scan enters the next step as data for reverse mode (training windows run this body:
+        # ray casting is piecewise smooth in the pose, its derivative jumps where a beam changes
+        # edge); the identity in the forward pass, so the sweeps' program is unchanged
+        obs1 = obs1.replace(lidar=jax.lax.stop_gradient(obs1.lidar))
         clr = true_clearance(cfg, scene, x1)
         err = rms_px(proj1.s, scene.s_star)
         ev1 = update_events(cfg, ev.replace(done=~active), t1, err, jnp.abs(u_applied[0]), jnp.all(proj1.visible), clr,
@@ -320,9 +328,9 @@ def _episode_fns(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: A
 
 
 def _episode(cfg: Config, params: ctl.ControllerParams, scene: Scene, key: Array, steps: int, controller_step=None, faults=None):
-    """The scan of one episode (:func:`_episode_fns`); returns ``(head, outs, carry)``: the
+    """The scan of one episode (:func:`episode_fns`); returns ``(head, outs, carry)``: the
     sensing at t = 0, the per-step outputs and the final carry."""
-    init, body = _episode_fns(cfg, params, scene, key, steps, controller_step, faults)
+    init, body = episode_fns(cfg, params, scene, key, steps, controller_step, faults)
     head, carry0 = init()
     carry, outs = jax.lax.scan(body, carry0, jnp.arange(steps))
     return head, outs, carry
@@ -425,7 +433,7 @@ def episode_observations(cfg: Config, scene: Scene, key: Array, traj: Trajectory
     """The observations the controller of :func:`rollout` received at each step k = 0..T-1
     (stacked, leading axis T): :func:`sense` at ``traj.states[k]``, ``t = k dt``, with the
     episode's per-step keys (``jax.random.split(key, T + 1)``, the schedule of
-    :func:`_episode_fns`) and its faults; what a robot would have recorded (``covg_jax.bag``)."""
+    :func:`episode_fns`) and its faults; what a robot would have recorded (``covg_jax.bag``)."""
     steps = int(traj.u.shape[0])
     dtype = scene.start_state.dtype
     faults = _resolve_faults(cfg, faults, key, dtype)
@@ -462,7 +470,7 @@ def _chunk_init(cfg: Config, steps: int, params, scenes: Scene, keys: Array, fau
     def one(scene, key, fp):
         if fp is not None:
             scene = faulted_scene(cfg, fp, scene)
-        head, carry = _episode_fns(cfg, params, scene, key, steps, faults=fp)[0]()
+        head, carry = episode_fns(cfg, params, scene, key, steps, faults=fp)[0]()
         return scene, head, carry
 
     return _over_scenes(cfg, one, scenes, keys, faults)
@@ -472,7 +480,7 @@ def _chunk_segment(cfg: Config, steps: int, seg: int, params, scenes: Scene, key
     """``(carry, outs)``: steps ``k0 .. k0 + seg - 1`` of a chunk (the same scan body as one scan over
     the episode; steps past ``steps`` are inactive padding), outputs ``(chunk, seg, ...)``."""
     def one(scene, key, fp, c):
-        body = _episode_fns(cfg, params, scene, key, steps, faults=fp)[1]
+        body = episode_fns(cfg, params, scene, key, steps, faults=fp)[1]
         return jax.lax.scan(body, c, k0 + jnp.arange(seg, dtype=jnp.int32))
 
     return _over_scenes(cfg, one, scenes, keys, faults, carry)
