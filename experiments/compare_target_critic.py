@@ -19,7 +19,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from covg_jax.control import controller as ctl
-from covg_jax.learn import train  # noqa: E402
+from covg_jax.learn import stages, train  # noqa: E402
 
 
 def main() -> int:
@@ -32,7 +32,7 @@ def main() -> int:
     for tau in (0.2, 1.0):
         tc = dataclasses.replace(tc0, target_tau=tau, critic_batch=1024, mode="critic")
         st = train.initial_state(cfg, tc, "critic", ctl.init_params(cfg, jnp.float32))
-        upd, val = train._critic_update_fn(cfg, tc), train._validate_fn(cfg, tc)
+        upd, val = stages.get("critic").update_fn(cfg, tc), train._validate_fn(cfg, tc)
         rows = []
         for i in range(16):
             st, m = upd(st, tb)

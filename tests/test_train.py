@@ -185,3 +185,57 @@ def test_training_window_is_the_sweeps_episode_with_faults():
     u = np.asarray(traj.u[sl])
     np.testing.assert_allclose(np.asarray(outs.costs[0, :, 3]), np.sum(np.asarray(cfg.controller.r) * u * u, -1), rtol=1e-9, atol=1e-12)
     assert np.any(np.abs(np.asarray(traj.u_applied[sl]) - u) > 1e-6)  # the faults did act on the plant
+
+
+def test_a_new_stage_runs_through_the_shared_loop(tmp_path, monkeypatch):
+    """The stage protocol (learn/stage.py): a stage defined outside the package, registered beside
+    the built-in ones, runs through `train.train` with the shared buffers, validation, history,
+    curves, checkpoints and resume, and no built-in stage's module is involved. The probe stage
+    is a real (tiny) signal: random search on the critic's two log-scales, keeping a perturbation
+    when the closed-loop objective of the same windows improves."""
+    from covg_jax.learn import objectives, rollout, stages
+    from covg_jax.learn.stage import Stage
+
+    def init(cfg, tc, params, key):
+        return {"step": jnp.zeros((), jnp.int32), "key": key, "params": params}
+
+    def update_fn(cfg, tc):
+        def J(params, slots):
+            _, outs = rollout.run_windows(cfg, tc, params, rollout.with_critic(slots, params.critic), 1, cfg.sim.map_batch)
+            return objectives.objective(tc, outs)[0]
+
+        def update(state, buffer):
+            key, k_sample, k_step = jax.random.split(state["key"], 3)
+            p = state["params"]
+            slots = rollout.sample_slots(buffer, k_sample, 2)
+            L = p.critic.L_risk
+            step = 0.3 * jax.random.normal(k_step, (), L.dtype)  # a log-scale step: P_risk times e^step, SPD
+            trial = p.replace(critic=p.critic.replace(L_risk=L + step * jnp.eye(L.shape[0], dtype=L.dtype)))
+            j0, j1 = J(p, slots), J(trial, slots)
+            keep = j1 < j0
+            params = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, b, a), p, trial)
+            return {"step": state["step"] + 1, "key": key, "params": params}, {"loss": jnp.minimum(j0, j1), "kept": keep}
+
+        return jax.jit(update)
+
+    monkeypatch.setitem(stages.STAGES, "probe", Stage(name="probe", loss_title="random search on J", init=init, update_fn=update_fn))
+    monkeypatch.setattr(stages, "ORDER", stages.ORDER + ("probe",))
+
+    @dataclasses.dataclass(frozen=True)
+    class ProbeConfig(train.TrainConfig):
+        probe_dtype: str = "float32"
+        probe_updates: int = 3
+
+        def stages(self):
+            return ("probe",)
+
+    cfg, tc, raw = tiny()
+    pc = ProbeConfig(**{**{f.name: getattr(tc, f.name) for f in dataclasses.fields(tc)}, "checkpoint_every": 1})
+    out = tmp_path / "probe"
+    s = train.train(cfg, pc, out, raw=raw, progress=False, stop_after=2)
+    assert s["stages"]["probe"]["updates"] == 2 and s.get("interrupted")
+    s = train.train(cfg, pc, out, resume=True, raw=raw, progress=False)
+    assert s["stages"]["probe"]["updates"] == 3
+    assert (out / "probe" / "history.jsonl").exists() and (out / "curves_probe.csv").exists()
+    rows = (out / "curves_probe.csv").read_text().splitlines()
+    assert rows[0].startswith("update") and len(rows) == 1 + 4  # update 0 (validation) and 3 updates
