@@ -15,18 +15,20 @@ train:
   val_batch: 64
   val_window: 8
   val_every: 5
-  critic_dtype: float32
-  critic_updates: 20
-  critic_batch: 4096
-  critic_window: 1
-  critic_inner_steps: 8
-  critic_lr: 0.05
-  target_tau: 0.2
-  rbf_dtype: float64
-  rbf_updates: 30
-  rbf_batch: 16
-  rbf_window: 4
-  rbf_lr: 0.02               # weights and bias
-  rbf_shape_lr: 0.0005       # centres and log-widths: with 0.05 the map saturated (kappa = 1 everywhere) in 6 updates
+  critic:                    # stage 1 (learn/stage_critic.py)
+    dtype: float32
+    updates: 20
+    batch: 4096
+    window: 1
+    inner_steps: 8
+    lr: 0.05
+    target_tau: 0.2
+  rbf:                       # stage 2 (learn/stage_rbf.py)
+    dtype: float64
+    updates: 30
+    batch: 16
+    window: 4
+    lr: 0.02                 # weights and bias
+    shape_lr: 0.0005         # centres and log-widths: with 0.05 the map saturated (kappa = 1 everywhere) in 6 updates
   checkpoint_every: 5
   keep: 3

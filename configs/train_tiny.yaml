@@ -16,12 +16,14 @@ train:
   val_batch: 4
   val_window: 2
   val_every: 2
-  critic_updates: 4
-  critic_batch: 8
-  critic_window: 1
-  critic_inner_steps: 2
-  rbf_updates: 4
-  rbf_batch: 2
-  rbf_window: 2
+  critic:
+    updates: 4
+    batch: 8
+    window: 1
+    inner_steps: 2
+  rbf:
+    updates: 4
+    batch: 2
+    window: 2
   checkpoint_every: 2
   keep: 2

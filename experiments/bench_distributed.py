@@ -32,9 +32,10 @@ train:
   val_batch: 8
   val_window: 2
   val_every: 1000
-  critic_updates: {updates}
-  critic_batch: {batch}
-  critic_window: 2
+  critic:
+    updates: {updates}
+    batch: {batch}
+    window: 2
   checkpoint_every: 1000
 """
 

@@ -30,7 +30,7 @@ def main() -> int:
     val_slots = train.sample_slots(vb, jax.random.PRNGKey(tc0.val_seed + 7919), tc0.val_batch)
     res = {}
     for tau in (0.2, 1.0):
-        tc = dataclasses.replace(tc0, target_tau=tau, critic_batch=1024, mode="critic")
+        tc = dataclasses.replace(tc0, critic=dataclasses.replace(tc0.critic, target_tau=tau, batch=1024), mode="critic")
         st = train.initial_state(cfg, tc, "critic", ctl.init_params(cfg, jnp.float32))
         upd, val = stages.get("critic").update_fn(cfg, tc), train._validate_fn(cfg, tc)
         rows = []

@@ -38,11 +38,12 @@ train:
   val_batch: 3
   val_window: 2
   val_every: {val_every}
-  critic_dtype: float64
-  critic_updates: {updates}
-  critic_batch: 7
-  critic_window: 1
-  critic_inner_steps: 2
+  critic:
+    dtype: float64
+    updates: {updates}
+    batch: 7
+    window: 1
+    inner_steps: 2
   checkpoint_every: {every}
   keep: 4
 """

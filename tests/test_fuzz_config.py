@@ -465,9 +465,9 @@ def test_truncated_or_flipped_training_yaml(data):
     (b"base: paper_sim\n\xff", "CONFIG", "not UTF-8 text"),  # was UnicodeDecodeError
     (b"base: paper_sim\noverrides: {1: 2}\n", "overrides.1", "dotted config path"),  # TypeError: keywords must be strings
     (b"base: paper_sim\ntrain: {seed: 2020-13-45}\n", "CONFIG", "month must be"),  # ValueError from PyYAML
-    (b"base: paper_sim\ntrain: {critic_lr: 1" + b"0" * 400 + b"}\n", "train.critic_lr", "finite"),  # OverflowError
+    (b"base: paper_sim\ntrain: {critic: {lr: 1" + b"0" * 400 + b"}}\n", "train.critic.lr", "finite"),  # OverflowError
     (b"base: paper_sim\ntrain: {seed: 100000000000000000000000000}\n", "train.seed", "64-bit"),  # PRNGKey would overflow
-    (b"base: paper_sim\ntrain: {critic_lr: .inf}\n", "train.critic_lr", "finite"),  # an infinite step was accepted
+    (b"base: paper_sim\ntrain: {critic: {lr: .inf}}\n", "train.critic.lr", "finite"),  # an infinite step was accepted
     (b"base: " + b"[" * 3000, "CONFIG", "nested too deeply"),  # RecursionError
 ])
 def test_regression_training_config_loader(tmp_path, text, path, why):

@@ -45,10 +45,11 @@ train:
   val_batch: 2
   val_window: 1
   val_every: 2
-  critic_updates: 6
-  critic_batch: 4
-  critic_window: 1
-  critic_inner_steps: 1
+  critic:
+    updates: 6
+    batch: 4
+    window: 1
+    inner_steps: 1
   checkpoint_every: 2
   keep: 2
 """
@@ -128,12 +129,12 @@ def test_interrupted_around_a_checkpoint_resumes_identically(small, monkeypatch,
     assert _rows(out / "curves_critic.csv") == _rows(d / "ref" / "curves_critic.csv")
     assert _history(out / "critic" / "history.jsonl") == _history(d / "ref" / "critic" / "history.jsonl")
     ups = [r["update"] for r in _rows(out / "curves_critic.csv")]
-    assert ups == [str(i) for i in range(tc.critic_updates + 1)]  # 0 (validation at the start), 1..6 once each
+    assert ups == [str(i) for i in range(tc.critic.updates + 1)]  # 0 (validation at the start), 1..6 once each
     # the whole newest checkpoint (optimizer state, target critic, key, step) equals the uninterrupted one
     with Checkpointer(d / "ref" / "critic" / "ckpt") as ca, Checkpointer(out / "critic" / "ckpt") as cb:
         sa, na, _ = ca.restore_latest(None)
         sb, nb, _ = cb.restore_latest(None)
-    assert sa == sb == tc.critic_updates and sorted(na) == sorted(nb)
+    assert sa == sb == tc.critic.updates and sorted(na) == sorted(nb)
     assert all(na[k].dtype == nb[k].dtype and np.array_equal(na[k], nb[k]) for k in na)
 
 
@@ -169,4 +170,4 @@ def test_sigkill_mid_run_then_resume_equals_uninterrupted(tmp_path):
 
 
 def tc_updates(cfg_path: Path) -> int:
-    return train.load_train_config(cfg_path)[1].critic_updates
+    return train.load_train_config(cfg_path)[1].critic.updates

@@ -37,12 +37,15 @@ def _write(tmp_path, text):
 
 
 @pytest.mark.parametrize("text, field", [
-    ("base: paper_sim\ntrain: {critic_batch: 0}\n", "train.critic_batch"),
+    ("base: paper_sim\ntrain: {critic: {batch: 0}}\n", "train.critic.batch"),
+    ("base: paper_sim\ntrain: {critic_batch: 4}\n", "train.critic_batch"),  # a flat key of older files: where it moved
     ("base: paper_sim\ntrain: {val_seed: 3, train_seed: 3}\n", "train.val_seed"),
     ("base: paper_sim\ntrain: {mode: everything}\n", "train.mode"),
     ("base: paper_sim\ntrain: {learning_rate: 0.1}\n", "train.learning_rate"),
-    ("base: paper_sim\ntrain: {critic_lr: fast}\n", "train.critic_lr"),
-    ("base: paper_sim\ntrain: {target_tau: 0}\n", "train.target_tau"),
+    ("base: paper_sim\ntrain: {critic: {lr: fast}}\n", "train.critic.lr"),
+    ("base: paper_sim\ntrain: {rbf: {learn_widths: 1}}\n", "train.rbf.learn_widths"),
+    ("base: paper_sim\ntrain: {critic: 3}\n", "train.critic"),
+    ("base: paper_sim\ntrain: {critic: {target_tau: 0}}\n", "train.critic.target_tau"),
     ("base: paper_sim\nepochs: 3\n", "epochs"),
     ("base: paper_sim\noverrides: {controller.horizon: 0}\n", "controller.horizon"),
 ])
@@ -80,7 +83,7 @@ def test_resume_equals_uninterrupted(runs):
     cfg, tc, _ = tiny()
     assert part.get("interrupted") and part["stages"]["critic"]["updates"] == 3
     # checkpoints every 2 updates: the resume restarts from update 2 and redoes 3 and 4
-    assert resumed["stages"]["critic"]["updates"] == tc.critic_updates == 4
+    assert resumed["stages"]["critic"]["updates"] == tc.critic.updates == 4
     assert resumed["stages"]["critic"]["updates_run"] == 2
     assert _leaves_equal(full["params"], resumed["params"])
     # and the parameters did move
@@ -112,7 +115,7 @@ def test_resume_refuses_other_config_and_fresh_run_refuses_existing(runs):
     d, _, _, _ = runs
     cfg, tc, raw = tiny()
     with pytest.raises(CheckpointError, match="differs"):
-        train.train(cfg, dataclasses.replace(tc, critic_lr=0.5), d / "full", resume=True, raw=raw, progress=False)
+        train.train(cfg, dataclasses.replace(tc, critic=dataclasses.replace(tc.critic, lr=0.5)), d / "full", resume=True, raw=raw, progress=False)
     with pytest.raises(CheckpointError, match="already holds checkpoints"):
         train.train(cfg, tc, d / "full", raw=raw, progress=False)
     with pytest.raises(CheckpointError, match="is missing"):
@@ -131,7 +134,7 @@ def test_both_stages_resume_equals_uninterrupted_and_rbf_moves(tmp_path):
     """Stage 2 (gradients through the QP in float64) resumed mid-way equals an uninterrupted run."""
     cfg, tc, raw = train.load_train_config(TINY)
     full = train.train(cfg, tc, tmp_path / "full", raw=raw, progress=False)
-    train.train(cfg, tc, tmp_path / "part", raw=raw, progress=False, stop_after=tc.critic_updates + 1)
+    train.train(cfg, tc, tmp_path / "part", raw=raw, progress=False, stop_after=tc.critic.updates + 1)
     res = train.train(cfg, tc, tmp_path / "part", resume=True, raw=raw, progress=False)
     assert _leaves_equal(full["params"], res["params"])
     assert full["params"].rbf.weights.dtype == jnp.float64
@@ -222,9 +225,13 @@ def test_a_new_stage_runs_through_the_shared_loop(tmp_path, monkeypatch):
     monkeypatch.setattr(stages, "ORDER", stages.ORDER + ("probe",))
 
     @dataclasses.dataclass(frozen=True)
+    class ProbeSettings:  # the new stage's section, as the built-in ones have theirs (learn/settings.py)
+        dtype: str = "float32"
+        updates: int = 3
+
+    @dataclasses.dataclass(frozen=True)
     class ProbeConfig(train.TrainConfig):
-        probe_dtype: str = "float32"
-        probe_updates: int = 3
+        probe: ProbeSettings = ProbeSettings()
 
         def stages(self):
             return ("probe",)
@@ -239,3 +246,16 @@ def test_a_new_stage_runs_through_the_shared_loop(tmp_path, monkeypatch):
     assert (out / "probe" / "history.jsonl").exists() and (out / "curves_probe.csv").exists()
     rows = (out / "curves_probe.csv").read_text().splitlines()
     assert rows[0].startswith("update") and len(rows) == 1 + 4  # update 0 (validation) and 3 updates
+
+
+def test_an_older_runs_flat_stage_keys_are_read_into_their_sections():
+    """run.json of a run from before the stage sections (flat ``critic_batch``, ``target_tau``,
+    ``rbf_lr``, ...) still loads (``covg export`` of an older run), into the same settings."""
+    from covg_jax.learn.settings import nest_flat_keys
+
+    flat = {"mode": "both", "critic_batch": 3, "target_tau": 0.5, "rbf_lr": 0.1, "learn_widths": False, "val_seed": 9}
+    tc = train.train_config_from_dict(nest_flat_keys(flat))
+    assert (tc.critic.batch, tc.critic.target_tau, tc.rbf.lr, tc.rbf.learn_widths, tc.val_seed) == (3, 0.5, 0.1, False, 9)
+    assert tc.critic.lr == train.TrainConfig().critic.lr  # the rest at its defaults
+    with pytest.raises(ConfigError, match=r"train\.critic_batch: moved to train\.critic\.batch"):
+        train.train_config_from_dict(flat)  # a training file with the flat keys is told where they went

@@ -14,7 +14,7 @@ import numpy as np
 
 from covg_jax.config import Config, config_to_dict
 from covg_jax.learn.checkpoint import CheckpointError
-from covg_jax.learn.settings import TrainConfig, train_config_from_dict
+from covg_jax.learn.settings import TrainConfig, nest_flat_keys, train_config_from_dict
 
 
 def write_curves(out: Path, stage: str, rows: list[dict], loss_title: str = "") -> None:
@@ -113,4 +113,4 @@ def load_run_config(out: str | Path) -> tuple[Config, TrainConfig]:
     if not p.exists():
         raise CheckpointError(f"{p} is missing: {out} is not a training output folder")
     doc = json.loads(p.read_text())
-    return config_from_dict(doc["config"]), train_config_from_dict(doc["train"])
+    return config_from_dict(doc["config"]), train_config_from_dict(nest_flat_keys(doc["train"]))  # older runs: flat stage keys

@@ -5,134 +5,125 @@ value is a one-line :class:`ConfigError` naming it."""
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
 
-from covg_jax.config import Config, ConfigError, _key_name, read_yaml_file, replace as cfg_replace, resolve_config
+from covg_jax.config import (Config, ConfigError, _key_name, build_dataclass, read_yaml_file, replace as cfg_replace, resolve_config,
+                             rule_field as _f)
+
+
+@dataclass(frozen=True)
+class CriticStageConfig:
+    """Stage 1, the critic TD (``train.critic``; learn/stage_critic.py)."""
+
+    dtype: str = _f("float32", choices=("float32", "float64"))
+    updates: int = _f(20, ge=0)
+    batch: int = _f(4096, ge=1)  # slots (scenes) per update
+    window: int = _f(1, ge=1)  # closed-loop steps per slot per update (transitions = batch * window)
+    inner_steps: int = _f(8, ge=1)  # optax steps per batch of transitions
+    lr: float = _f(0.05, gt=0.0)
+    target_tau: float = _f(0.2, gt=0.0, le=1.0)  # Polyak rate of the target critic (1 = no target network)
+
+
+@dataclass(frozen=True)
+class RBFStageConfig:
+    """Stage 2, the risk map through the QP (``train.rbf``; learn/stage_rbf.py)."""
+
+    dtype: str = _f("float64", choices=("float32", "float64"))
+    updates: int = _f(30, ge=0)
+    batch: int = _f(16, ge=1)
+    window: int = _f(4, ge=1)
+    lr: float = _f(0.02, gt=0.0)  # weights and bias
+    shape_lr: float = _f(0.002, gt=0.0)  # centres and log-widths (the map is far more sensitive to them)
+    learn_centres: bool = True
+    learn_widths: bool = True
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Training settings (the ``train:`` section of a ``configs/train_*.yaml``)."""
+    """Training settings (the ``train:`` section of a ``configs/train_*.yaml``): what every stage
+    shares, and one section per stage (``critic``, ``rbf``), read by the strict config loader
+    (``config.build_dataclass``: an unknown key or a value against its rule is a one-line
+    :class:`ConfigError` naming ``train.<section>.<key>``)."""
 
-    mode: str = "both"  # critic | both
+    mode: str = _f("both", choices=("critic", "both"))  # critic: stage 1 only; both: stage 1 then 2
     seed: int = 0  # update keys
     train_seed: int = 1  # training scenes
     val_seed: int = 2  # validation scenes (must differ from train_seed)
-    collect_scenes: int = 256  # training scenes rolled out to fill the start buffer
-    collect_steps: int = 240
-    collect_stride: int = 8
-    val_scenes: int = 32
-    val_batch: int = 64  # validation windows (from the validation buffer)
-    val_window: int = 8
-    val_every: int = 5
-    # stage 1: critic TD (float32 by default)
-    critic_dtype: str = "float32"
-    critic_updates: int = 20
-    critic_batch: int = 4096  # slots (scenes) per update
-    critic_window: int = 1  # closed-loop steps per slot per update (transitions = batch * window)
-    critic_inner_steps: int = 8  # optax steps per batch of transitions
-    critic_lr: float = 0.05
-    target_tau: float = 0.2  # Polyak rate of the target critic (1 = no target network)
-    # stage 2: risk map through the QP (float64 by default)
-    rbf_dtype: str = "float64"
-    rbf_updates: int = 30
-    rbf_batch: int = 16
-    rbf_window: int = 4
-    rbf_lr: float = 0.02  # weights and bias
-    rbf_shape_lr: float = 0.002  # centres and log-widths (the map is far more sensitive to them)
-    learn_centres: bool = True
-    learn_widths: bool = True
-    grad_clip: float = 1.0
-    w_track: float = 1.0
-    w_clearance: float = 100.0
-    w_fov: float = 10.0
-    w_effort: float = 0.1
-    clearance_margin: float = 0.15  # m
+    collect_scenes: int = _f(256, ge=1)  # training scenes rolled out to fill the start buffer
+    collect_steps: int = _f(240, ge=1)
+    collect_stride: int = _f(8, ge=1)
+    val_scenes: int = _f(32, ge=1)
+    val_batch: int = _f(64, ge=1)  # validation windows (from the validation buffer)
+    val_window: int = _f(8, ge=1)
+    val_every: int = _f(5, ge=1)
+    grad_clip: float = _f(1.0, gt=0.0)  # global-norm clip of every stage's gradient
+    # the closed-loop objective J (the risk-map stage's loss, every validation's figure)
+    w_track: float = _f(1.0, ge=0.0)
+    w_clearance: float = _f(100.0, ge=0.0)
+    w_fov: float = _f(10.0, ge=0.0)
+    w_effort: float = _f(0.1, ge=0.0)
+    clearance_margin: float = _f(0.15, ge=0.0)  # m
     # checkpoints
-    checkpoint_every: int = 5
-    keep: int = 3
+    checkpoint_every: int = _f(5, ge=1)
+    keep: int = _f(3, ge=1)
+    critic: CriticStageConfig = CriticStageConfig()
+    rbf: RBFStageConfig = RBFStageConfig()
+
+    def _check(self, path: str) -> None:
+        if self.train_seed == self.val_seed:
+            raise ConfigError(f"{path}.val_seed", self.val_seed,
+                              f"must differ from {path}.train_seed ({self.train_seed}): validation scenes come from a disjoint seed")
+        if self.collect_stride > self.collect_steps:
+            raise ConfigError(f"{path}.collect_stride", self.collect_stride, f"must be <= {path}.collect_steps ({self.collect_steps})")
 
     def check(self) -> None:
-        def bad(name, why):
-            raise ConfigError(f"train.{name}", getattr(self, name), why)
-
-        if self.mode not in ("critic", "both"):
-            bad("mode", "must be one of ['critic', 'both']")
-        if self.train_seed == self.val_seed:
-            bad("val_seed", f"must differ from train.train_seed ({self.train_seed}): validation scenes come from a disjoint seed")
-        for n in ("critic_dtype", "rbf_dtype"):
-            if getattr(self, n) not in ("float32", "float64"):
-                bad(n, "must be 'float32' or 'float64'")
-        for n in ("collect_scenes", "collect_steps", "collect_stride", "val_scenes", "val_batch", "val_window", "val_every",
-                  "critic_batch", "critic_window", "critic_inner_steps", "rbf_batch", "rbf_window", "checkpoint_every", "keep"):
-            if getattr(self, n) < 1:
-                bad(n, "must be >= 1")
-        for n in ("critic_updates", "rbf_updates"):
-            if getattr(self, n) < 0:
-                bad(n, "must be >= 0")
-        if self.collect_stride > self.collect_steps:
-            bad("collect_stride", f"must be <= train.collect_steps ({self.collect_steps})")
-        for n in ("critic_lr", "rbf_lr", "rbf_shape_lr", "grad_clip"):
-            if not getattr(self, n) > 0:
-                bad(n, "must be > 0")
-        for n in ("critic_lr", "rbf_lr", "rbf_shape_lr"):
-            if not math.isfinite(getattr(self, n)):
-                bad(n, "must be finite")
-        if not 0 < self.target_tau <= 1:
-            bad("target_tau", "must be in (0, 1]")
-        for n in ("w_track", "w_clearance", "w_fov", "w_effort", "clearance_margin"):
-            if getattr(self, n) < 0 or not math.isfinite(getattr(self, n)):
-                bad(n, "must be finite and >= 0")
+        """Every rule, as the loader applies them (for settings built in code, e.g. by ``dataclasses.replace``)."""
+        build_dataclass(type(self), dataclasses.asdict(self), "train")
 
     def stage_dtype(self, stage: str):
-        """A stage's float dtype: its ``<stage>_dtype`` setting."""
-        return jnp.float64 if getattr(self, f"{stage}_dtype") == "float64" else jnp.float32
+        """A stage's float dtype: its section's ``dtype``."""
+        return jnp.float64 if getattr(self, stage).dtype == "float64" else jnp.float32
 
     def stage_updates(self, stage: str) -> int:
-        """A stage's number of updates: its ``<stage>_updates`` setting."""
-        return int(getattr(self, f"{stage}_updates"))
+        """A stage's number of updates: its section's ``updates``."""
+        return int(getattr(self, stage).updates)
 
     def stages(self) -> tuple[str, ...]:
         return ("critic",) if self.mode == "critic" else ("critic", "rbf")
 
 
+# the flat keys of the training files before the sections (2026-12-24): refused with where they went
+_MOVED = {**{f"critic_{k}": f"critic.{k}" for k in ("dtype", "updates", "batch", "window", "inner_steps", "lr")},
+          "target_tau": "critic.target_tau",
+          **{f"rbf_{k}": f"rbf.{k}" for k in ("dtype", "updates", "batch", "window", "lr", "shape_lr")},
+          "learn_centres": "rbf.learn_centres", "learn_widths": "rbf.learn_widths"}
+
+
+def nest_flat_keys(data: dict) -> dict:
+    """``data`` with the flat stage keys of older runs (``critic_batch``, ...) moved into their
+    sections (what ``load_run_config`` reads from an older run's run.json)."""
+    out = {k: v for k, v in data.items() if k not in _MOVED}
+    for k, v in data.items():
+        if k in _MOVED:
+            sec, name = _MOVED[k].split(".")
+            out.setdefault(sec, {})[name] = v
+    return out
+
+
 def train_config_from_dict(data: Any) -> TrainConfig:
+    """The validated :class:`TrainConfig` of a ``train:`` mapping (None: every default)."""
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError("train", data, "must be a mapping")
-    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
-    kw = {}
-    for k, v in data.items():
-        if k not in fields:
-            raise ConfigError(f"train.{_key_name(k)}", v, f"unknown key; known: {sorted(fields)}")
-        default = fields[k].default
-        if isinstance(default, bool):
-            if not isinstance(v, bool):
-                raise ConfigError(f"train.{k}", v, "must be true or false")
-        elif isinstance(default, int):
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise ConfigError(f"train.{k}", v, "must be an integer")
-            if not -(2**63) <= v < 2**63:  # seeds become PRNG keys, counts array sizes
-                raise ConfigError(f"train.{k}", v, "integer out of the 64-bit range")
-        elif isinstance(default, float):
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise ConfigError(f"train.{k}", v, "must be a number")
-            try:
-                v = float(v)
-            except OverflowError:  # float(10**400)
-                raise ConfigError(f"train.{k}", v, "must be a finite number") from None
-        elif isinstance(default, str) and not isinstance(v, str):
-            raise ConfigError(f"train.{k}", v, "must be a string")
-        kw[k] = v
-    tc = TrainConfig(**kw)
-    tc.check()
-    return tc
+    for k in data:
+        if k in _MOVED:
+            raise ConfigError(f"train.{k}", data[k], f"moved to train.{_MOVED[k]} (one section per stage)")
+    return build_dataclass(TrainConfig, data, "train")
 
 
 def load_train_config(path: str | Path) -> tuple[Config, TrainConfig, dict]:

@@ -1,7 +1,7 @@
 """Stage 1, the critic (eq. 45-47): batched TD on transitions of the closed loop, by optax on
 ``L = logm(P)`` (every iterate ``P = expm(L)`` SPD), eigenvalues of ``L`` clamped after each step
 (``adp.project_critic``), a Polyak-averaged target critic (an average in log space is the
-log-Euclidean mean, so the target is SPD too; ``target_tau = 1``: the plain semi-gradient)."""
+log-Euclidean mean, so the target is SPD too; ``critic.target_tau = 1``: the plain semi-gradient)."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from covg_jax.learn.stage import Stage
 
 
 def critic_optimizer(tc: TrainConfig):
-    return optax.chain(optax.clip_by_global_norm(tc.grad_clip), optax.adam(tc.critic_lr))
+    return optax.chain(optax.clip_by_global_norm(tc.grad_clip), optax.adam(tc.critic.lr))
 
 
 def init(cfg: Config, tc: TrainConfig, params, key) -> dict:
@@ -37,8 +37,8 @@ def update_fn(cfg: Config, tc: TrainConfig):
     def update(state, buffer):
         key, k_sample, _ = jax.random.split(state["key"], 3)  # (the third key drew window noise before the windows ran the episodes' own)
         params = state["params"]
-        slots = with_critic(sample_slots(buffer, k_sample, tc.critic_batch), params.critic)
-        _, outs = run_windows(cfg, tc, params, slots, tc.critic_window, cfg.sim.map_batch)
+        slots = with_critic(sample_slots(buffer, k_sample, tc.critic.batch), params.critic)
+        _, outs = run_windows(cfg, tc, params, slots, tc.critic.window, cfg.sim.map_batch)
         flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), outs)
         tr, mask = jax.lax.stop_gradient(flat.transition), flat.td_valid
         target = state["target"]
@@ -50,8 +50,8 @@ def update_fn(cfg: Config, tc: TrainConfig):
             critic = adp.project_critic(optax.apply_updates(critic, upd), tds)
             return (critic, opt_state), loss
 
-        (critic, opt_state), losses = jax.lax.scan(inner, (params.critic, state["opt_state"]), None, length=tc.critic_inner_steps)
-        target = optax.incremental_update(critic, target, tc.target_tau)  # L_bar <- (1 - tau) L_bar + tau L
+        (critic, opt_state), losses = jax.lax.scan(inner, (params.critic, state["opt_state"]), None, length=tc.critic.inner_steps)
+        target = optax.incremental_update(critic, target, tc.critic.target_tau)  # L_bar <- (1 - tau) L_bar + tau L
         obj, terms = objective(tc, outs)
         new = {"step": state["step"] + 1, "key": key, "params": params.replace(critic=critic), "opt_state": opt_state, "target": target}
         metrics = {

@@ -2,9 +2,9 @@
 closed-loop objective J over short windows of the sweeps' episode loop, differentiated through
 the controller step, the differentiable QP (``qp.solve``'s custom VJP) and the plant (float64 by
 default: float32 QP gradients are unreliable, docs/qp_solvers.md). optax does the bookkeeping:
-frozen groups (``learn_centres`` / ``learn_widths`` off) by ``set_to_zero``, a step with a
+frozen groups (``rbf.learn_centres`` / ``rbf.learn_widths`` off) by ``set_to_zero``, a step with a
 non-finite gradient skipped by ``apply_if_finite``, the global-norm clip, Adam per group
-(``rbf_lr`` for the weights and the bias, ``rbf_shape_lr`` for the centres and log-widths), and
+(``rbf.lr`` for the weights and the bias, ``rbf.shape_lr`` for the centres and log-widths), and
 the centres and log-widths kept in their boxes by ``projections.projection_box``."""
 
 from __future__ import annotations
@@ -29,14 +29,14 @@ LOG_WIDTHS_BOX = (-4.0, 1.0)
 def labels(tc: TrainConfig) -> adp.RBFParams:
     """The optimizer group of each parameter: ``out`` (weights, bias), ``shape`` (centres and
     log-widths where learned) or ``frozen``."""
-    return adp.RBFParams(centres="shape" if tc.learn_centres else "frozen", log_widths="shape" if tc.learn_widths else "frozen",
+    return adp.RBFParams(centres="shape" if tc.rbf.learn_centres else "frozen", log_widths="shape" if tc.rbf.learn_widths else "frozen",
                          weights="out", bias="out")
 
 
 def rbf_optimizer(tc: TrainConfig):
     lab = labels(tc)
     freeze = optax.multi_transform({"out": optax.identity(), "shape": optax.identity(), "frozen": optax.set_to_zero()}, lab)
-    per_group = optax.multi_transform({"out": optax.adam(tc.rbf_lr), "shape": optax.adam(tc.rbf_shape_lr), "frozen": optax.set_to_zero()}, lab)
+    per_group = optax.multi_transform({"out": optax.adam(tc.rbf.lr), "shape": optax.adam(tc.rbf.shape_lr), "frozen": optax.set_to_zero()}, lab)
     # never applied anyway after non-finite steps: a run skips every such step
     return optax.apply_if_finite(optax.chain(freeze, optax.clip_by_global_norm(tc.grad_clip), per_group), max_consecutive_errors=2**31 - 1)
 
@@ -60,11 +60,11 @@ def update_fn(cfg: Config, tc: TrainConfig):
     def update(state, buffer):
         key, k_sample, _ = jax.random.split(state["key"], 3)  # (the third key drew window noise before the windows ran the episodes' own)
         params = state["params"]
-        slots = with_critic(sample_slots(buffer, k_sample, tc.rbf_batch), params.critic)
+        slots = with_critic(sample_slots(buffer, k_sample, tc.rbf.batch), params.critic)
 
         def loss_fn(rbf):
             p = params.replace(rbf=rbf)
-            _, outs = run_windows(cfg, tc, p, slots, tc.rbf_window, cfg.sim.map_batch)
+            _, outs = run_windows(cfg, tc, p, slots, tc.rbf.window, cfg.sim.map_batch)
             obj, terms = objective(tc, outs)
             return obj, terms
 
