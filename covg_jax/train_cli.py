@@ -37,12 +37,7 @@ def _cmd_train(args) -> int:
 
         if is_es_file(args.config):
             return _cmd_train_es(args)
-        cfg, tc, raw = train.load_train_config(args.config)
-        if args.set:
-            from covg_jax.config import apply_sets
-
-            cfg = apply_sets(cfg, args.set)  # the training file's config, then --set (strict)
-            raw = dict(raw, set=list(args.set))
+        cfg, tc, raw = train.load_train_config(args.config, args.set)  # the file, then --set (strict; train.* keys set the training)
         out = args.out or f"out/train_{__import__('pathlib').Path(args.config).stem}"
         t0 = time.perf_counter()
         summary = train.train(cfg, tc, out, resume=args.resume, raw=raw, progress=not args.no_progress,
@@ -182,7 +177,7 @@ def register(subparsers) -> None:
     from covg_jax import distributed as dist
     from covg_jax.config import add_set_argument
 
-    add_set_argument(t, "a value of the training runs' covg config", "; applied after the file's overrides; in an ES file, keys under es. set its es section (--set es.seed=43000)")
+    add_set_argument(t, "a value of the training runs' covg config", "; applied after the file's overrides; keys under train. set the training (--set train.critic.lr=0.1), in an ES file keys under es. its es section (--set es.seed=43000)")
 
     dist.add_arguments(t)
     t.set_defaults(func=_cmd_train)

@@ -259,3 +259,18 @@ def test_an_older_runs_flat_stage_keys_are_read_into_their_sections():
     assert tc.critic.lr == train.TrainConfig().critic.lr  # the rest at its defaults
     with pytest.raises(ConfigError, match=r"train\.critic_batch: moved to train\.critic\.batch"):
         train.train_config_from_dict(flat)  # a training file with the flat keys is told where they went
+
+
+def test_set_reaches_the_training_settings_and_the_config():
+    """``covg train FILE --set KEY=VALUE``: keys under ``train.`` set the training (sections by
+    dotted keys), any other key the covg config; the strict loader's one-line errors for both."""
+    cfg, tc, raw = train.load_train_config(TINY, ["train.critic.lr=0.5", "train.rbf.batch=3", "train.seed=7", "sim.dt=0.1"])
+    assert (tc.critic.lr, tc.rbf.batch, tc.seed, cfg.sim.dt) == (0.5, 3, 7, 0.1)
+    assert tc.critic.updates == train.load_train_config(TINY)[1].critic.updates  # the file's other settings kept
+    assert raw["set"] == ["train.critic.lr=0.5", "train.rbf.batch=3", "train.seed=7", "sim.dt=0.1"]
+    for sets, field in ((["train.critic.lrr=1"], "train.critic.lrr"), (["train.critic.lr=abc"], "train.critic.lr"),
+                        (["train.critic=3"], "train.critic"), (["train.seed.x=1"], "train.seed"),
+                        (["controller.horizonn=5"], "controller.horizonn")):
+        with pytest.raises(ConfigError) as e:
+            train.load_train_config(TINY, sets)
+        assert e.value.path == field, (sets, str(e.value))

@@ -126,9 +126,29 @@ def train_config_from_dict(data: Any) -> TrainConfig:
     return build_dataclass(TrainConfig, data, "train")
 
 
-def load_train_config(path: str | Path) -> tuple[Config, TrainConfig, dict]:
+def set_dotted(d: dict, key: str, value) -> dict:
+    """``d`` with ``value`` at the dotted ``key`` (``"critic.lr"`` -> ``d["critic"]["lr"]``; a copy)."""
+    head, _, rest = key.partition(".")
+    out = dict(d)
+    if not rest:
+        out[head] = value
+        return out
+    inner = out.get(head)
+    if inner is not None and not isinstance(inner, dict):
+        raise ConfigError(f"train.{head}", inner, f"a section (a mapping), so train.{key} cannot be set")
+    out[head] = set_dotted(inner or {}, rest, value)
+    return out
+
+
+def load_train_config(path: str | Path, sets=None) -> tuple[Config, TrainConfig, dict]:
     """``(cfg, train_cfg, raw)`` from a training YAML: ``base`` (a config name or path, relative to
-    the file), optional ``overrides`` (``{"dotted.key": value}``) and ``train`` (:class:`TrainConfig`)."""
+    the file), optional ``overrides`` (``{"dotted.key": value}``) and ``train`` (:class:`TrainConfig`).
+    ``sets`` (``--set KEY=VALUE`` strings) are applied after the file: a key under ``train.`` sets
+    that setting (``--set train.critic.lr=0.1``), any other key the covg config
+    (``--set faults.pixel_noise_std=1``); the same strict checks as the file's."""
+    from covg_jax.config import parse_sets
+
+    parsed = parse_sets(sets)
     p = Path(path)
     if not p.exists():
         raise ConfigError("CONFIG", str(path), "training config file not found")
@@ -150,7 +170,16 @@ def load_train_config(path: str | Path) -> tuple[Config, TrainConfig, dict]:
     for k in ov:
         if not isinstance(k, str):
             raise ConfigError(f"overrides.{k!r}", ov[k], "an override key is a dotted config path (a string)")
+    train_raw = raw.get("train")
+    for k, v in parsed.items():
+        if k.startswith("train."):
+            if train_raw is not None and not isinstance(train_raw, dict):
+                break  # train_config_from_dict names the bad section
+            train_raw = set_dotted(train_raw or {}, k[len("train."):], v)
+        else:
+            ov = {**ov, k: v}
     if ov:
         cfg = cfg_replace(cfg, **ov)
-    tc = train_config_from_dict(raw.get("train"))
-    return cfg, tc, {"base": base, "overrides": ov, "train": dataclasses.asdict(tc)}
+    tc = train_config_from_dict(train_raw)
+    out = {"base": base, "overrides": ov, "train": dataclasses.asdict(tc)}
+    return cfg, tc, (dict(out, set=list(sets)) if sets else out)
