@@ -118,134 +118,171 @@ def train(cfg: Config, tc: TrainConfig, out: str | Path, resume: bool = False, r
     curves and the progress bar, orbax writes each checkpoint once. When a process stops, the
     lowest surviving one checkpoints the last completed update, then a one-line
     :class:`distributed.LostProcess` says who stopped and where a resume continues."""
+    out, mesh, writer = _open_run(cfg, tc, Path(out), resume, raw)
+    params = ctl.init_params(cfg, jnp.float32)
+    summary: dict = {"stages": {}, "out": str(out), "processes": jax.process_count(), "devices": mesh.size}
+    budget = [stop_after]  # updates this call may still run (None: no limit), over every stage
+    buffers = _Buffers(cfg, tc, out)
+    for stage in tc.stages():
+        run = _StageRun(cfg, tc, out, stage, params, resume, mesh, writer)
+        if not run.complete:
+            run.run(buffers, budget, progress, checkpoint_at_stop)
+        params, summary["stages"][stage] = run.params(), run.summary
+        if run.interrupted:
+            summary["interrupted"] = True
+            break
+    summary["params"] = params
+    return summary
+
+
+def _open_run(cfg: Config, tc: TrainConfig, out: Path, resume: bool, raw: dict | None):
+    """Check the settings and the output folder (a fresh run refuses one with checkpoints, a resume
+    needs one with the same settings), write ``run.json``; ``(out, mesh, writer)``."""
     tc.check()
     if any(tc.stage_dtype(s) == jnp.float64 for s in tc.stages()):
         jax.config.update("jax_enable_x64", True)
-    out = Path(out)
     dist.check_shared_folder(out)  # every process reads and writes the checkpoints through it
     writer = dist.is_writer()
-    mesh = sim.scene_mesh()
+    held = [s for s in tc.stages() if Checkpointer(out / s / "ckpt").scan()[0]]
     if resume:
         check_run_config(out, cfg, tc)
-        found = [s for s in tc.stages() if Checkpointer(out / s / "ckpt").scan()[0]]
-        if not found:
+        if not held:
             raise CheckpointError(f"--resume: no checkpoint found under {out} (looked in {[str(out / s / 'ckpt') for s in tc.stages()]})")
     else:
-        existing = [s for s in tc.stages() if Checkpointer(out / s / "ckpt").scan()[0]]
-        if existing:
-            raise CheckpointError(f"{out} already holds checkpoints ({existing}): pass --resume to continue, or choose another --out")
+        if held:
+            raise CheckpointError(f"{out} already holds checkpoints ({held}): pass --resume to continue, or choose another --out")
         if writer:
             save_run_config(out, cfg, tc, raw or {})
-    params = ctl.init_params(cfg, jnp.float32)
-    summary: dict = {"stages": {}, "out": str(out), "processes": jax.process_count(), "devices": mesh.size}
-    done_updates = 0
-    buffers: dict = {}
-    for stage in tc.stages():
-        stage_impl = stages.get(stage)
-        dtype = stage_impl.dtype(tc)
-        n_updates = stage_impl.updates(tc)
-        ck = Checkpointer(out / stage / "ckpt", keep=tc.keep)
-        state = initial_state(cfg, tc, stage, params)
-        start = 0
-        if resume and ck.scan()[0]:
-            start, state, _ = ck.restore_latest(state)
-        state = dist.replicate(jax.tree_util.tree_map(jnp.asarray, state), mesh)
-        rows = load_history(out, stage, start) if start else []
-        if start >= n_updates:
-            params = jax.device_get(state["params"])
-            if writer:
-                write_curves(out, stage, rows, stage_impl.loss_title)  # a kill after the last checkpoint may have left the CSV behind
-            summary["stages"][stage] = {"updates": start, "resumed_complete": True}
-            ck.close()
-            continue
+    return out, sim.scene_mesh(), writer
+
+
+class _Buffers:
+    """The start buffers, collected (or read from ``out/buffers``) once, in the first stage's dtype,
+    on first use; each stage gets them cast to its own."""
+
+    def __init__(self, cfg: Config, tc: TrainConfig, out: Path):
+        self.cfg, self.tc, self.out, self.base, self.seconds = cfg, tc, out, None, 0.0
+
+    def get(self, dtype):
         t0 = time.perf_counter()
-        if not buffers:  # collected once (in the first stage's dtype, cached in out/buffers), cast for the others
-            buffers["base"] = cached_buffers(cfg, tc, out)
-        train_buf, val_buf = (cast_floats(b, dtype) for b in buffers["base"])
-        t_buf = time.perf_counter() - t0
-        val_slots = dist.replicate(sample_slots(val_buf, jax.random.PRNGKey(tc.val_seed + 7919), tc.val_batch), mesh)
-        train_buf = dist.replicate(train_buf, mesh)
-        update = stage_impl.update_fn(cfg, tc)
-        validate = _validate_fn(cfg, tc)
+        if self.base is None:
+            self.base = cached_buffers(self.cfg, self.tc, self.out)
+        bufs = tuple(cast_floats(b, dtype) for b in self.base)
+        self.seconds = time.perf_counter() - t0
+        return bufs
+
+
+class _StageRun:
+    """One stage of a run: its learner state (restored from its newest checkpoint on a resume), its
+    history rows, checkpoints, validation and progress bar."""
+
+    def __init__(self, cfg, tc, out: Path, stage: str, params, resume: bool, mesh, writer: bool):
+        self.cfg, self.tc, self.out, self.stage, self.mesh, self.writer = cfg, tc, out, stage, mesh, writer
+        self.impl = stages.get(stage)
+        self.n_updates = self.impl.updates(tc)
+        self.ck = Checkpointer(out / stage / "ckpt", keep=tc.keep)
+        state = initial_state(cfg, tc, stage, params)
+        self.start = 0
+        if resume and self.ck.scan()[0]:
+            self.start, state, _ = self.ck.restore_latest(state)
+        self.state = dist.replicate(jax.tree_util.tree_map(jnp.asarray, state), mesh)
+        self.rows = load_history(out, stage, self.start) if self.start else []
+        self.saved = self.start  # the newest checkpointed update of this stage
+        self.complete = self.start >= self.n_updates
+        self.interrupted = False
+        self.summary: dict = {"updates": self.start, "resumed_complete": True}
+        if self.complete:
+            if writer:
+                write_curves(out, stage, self.rows, self.impl.loss_title)  # a kill after the last checkpoint may have left the CSV behind
+            self.ck.close()
+
+    def params(self):
+        return jax.device_get(self.state["params"])
+
+    def checkpoint(self, st, solo: bool = False) -> None:
+        # the history first: a run killed after the checkpoint must find that checkpoint's rows (a
+        # resume keeps the rows up to its step and drops later ones)
+        if self.writer or solo:
+            save_history(self.out, self.stage, self.rows)
+        c = Checkpointer(self.out / self.stage / "ckpt", keep=self.tc.keep, solo=True) if solo else self.ck
+        try:
+            c.save(int(st["step"]), st, extra={"stage": self.stage})
+        finally:
+            if solo:
+                c.close()
+        if self.writer or solo:
+            write_curves(self.out, self.stage, self.rows, self.impl.loss_title)
+
+    def run(self, buffers: _Buffers, budget: list, progress: bool, checkpoint_at_stop: bool) -> None:
+        """The stage's updates from where it stands, validated every ``val_every``, checkpointed every
+        ``checkpoint_every`` (and at the end, and at a stop with ``checkpoint_at_stop``), while the
+        call's ``budget`` of updates lasts; a lost process ends it with :class:`distributed.LostProcess`."""
+        cfg, tc, stage, n = self.cfg, self.tc, self.stage, self.n_updates
+        t0 = time.perf_counter()
+        train_buf, val_buf = buffers.get(self.impl.dtype(tc))
+        t_buf = buffers.seconds
+        val_slots = dist.replicate(sample_slots(val_buf, jax.random.PRNGKey(tc.val_seed + 7919), tc.val_batch), self.mesh)
+        train_buf = dist.replicate(train_buf, self.mesh)
+        update, validate = self.impl.update_fn(cfg, tc), _validate_fn(cfg, tc)
         bar = None
-        if progress and writer:
+        if progress and self.writer:
             from tqdm import tqdm
 
-            bar = tqdm(total=n_updates, initial=start, unit="update", desc=f"train {stage}", dynamic_ncols=True)
-        t_upd = 0.0
-        last_val: dict = {}
-        saved = start  # the newest checkpointed update of this stage
-
-        def checkpoint(st, solo: bool = False) -> None:
-            # the history first: a run killed after the checkpoint must find that checkpoint's
-            # rows (a resume keeps the rows up to its step and drops later ones)
-            if writer or solo:
-                save_history(out, stage, rows)
-            c = Checkpointer(out / stage / "ckpt", keep=tc.keep, solo=True) if solo else ck
-            try:
-                c.save(int(st["step"]), st, extra={"stage": stage})
-            finally:
-                if solo:
-                    c.close()
-            if writer or solo:
-                write_curves(out, stage, rows, stage_impl.loss_title)
-
-        # a stop from the heartbeat thread: the closure reads ``state`` and ``saved`` as they are then
-        dist.on_lost(lambda missing: _save_after_loss(missing, stage, state, saved, checkpoint))  # noqa: B023
+            bar = tqdm(total=n, initial=self.start, unit="update", desc=f"train {stage}", dynamic_ncols=True)
+        t_upd, last_val = 0.0, {}
+        can_run = lambda: budget[0] is None or budget[0] > 0  # noqa: E731
+        # a stop from the heartbeat thread: reads ``state`` and ``saved`` as they are then
+        dist.on_lost(lambda missing: _save_after_loss(missing, stage, self.state, self.saved, self.checkpoint))
         try:
-            if start == 0 and n_updates > 0 and (stop_after is None or done_updates < stop_after):  # the starting point of the curves
-                last_val = host_floats(validate(state["params"], val_slots))
-                rows.append({"update": 0, **{f"val_{k}": v for k, v in last_val.items()}, "wall_s": time.perf_counter() - t0})
-            for i in range(start, n_updates):
-                if stop_after is not None and done_updates >= stop_after:
+            if self.start == 0 and n > 0 and can_run():  # the starting point of the curves
+                last_val = host_floats(validate(self.state["params"], val_slots))
+                self.rows.append({"update": 0, **{f"val_{k}": v for k, v in last_val.items()}, "wall_s": time.perf_counter() - t0})
+            for i in range(self.start, n):
+                if not can_run():
                     break
                 tu = time.perf_counter()
-                new, m = update(state, train_buf)
+                new, m = update(self.state, train_buf)
                 m = host_floats(m)  # a collective that failed (a lost process) raises here ...
-                state = jax.block_until_ready(new)  # ... or here: ``state`` stays the last completed update
+                self.state = jax.block_until_ready(new)  # ... or here: ``state`` stays the last completed update
                 t_upd += time.perf_counter() - tu
-                done_updates += 1
+                if budget[0] is not None:
+                    budget[0] -= 1
                 row = {"update": i + 1, **m, "wall_s": time.perf_counter() - t0}
-                rows.append(row)
-                if (i + 1) % tc.val_every == 0 or i + 1 == n_updates:
-                    last_val = host_floats(validate(state["params"], val_slots))
+                self.rows.append(row)
+                if (i + 1) % tc.val_every == 0 or i + 1 == n:
+                    last_val = host_floats(validate(self.state["params"], val_slots))
                     row.update({f"val_{k}": v for k, v in last_val.items()})
-                if (i + 1) % tc.checkpoint_every == 0 or i + 1 == n_updates:
-                    checkpoint(state)
-                    saved = i + 1
+                if (i + 1) % tc.checkpoint_every == 0 or i + 1 == n:
+                    self.checkpoint(self.state)
+                    self.saved = i + 1
                 if bar is not None:
                     post = {"loss": f"{m['loss']:.3g}"}
                     if last_val:
                         post.update(val_J=f"{last_val['objective']:.3g}", val_td=f"{last_val['td_loss']:.3g}", val_coll=f"{last_val['collision_rate']:.2f}")
                     bar.set_postfix(post)
                     bar.update(1)
-            if checkpoint_at_stop and int(state["step"]) > saved:
-                checkpoint(state)
-                saved = int(state["step"])
+            if checkpoint_at_stop and int(self.state["step"]) > self.saved:
+                self.checkpoint(self.state)
+                self.saved = int(self.state["step"])
         except Exception as exc:  # noqa: BLE001 - across processes every failure of a collective means a lost peer
             if not dist.enabled() or isinstance(exc, (ConfigError, CheckpointError)):
                 raise
             err = exc if isinstance(exc, dist.LostProcess) else dist.lost(exc, outcome="stopping")
-            note = _save_after_loss(err.missing, stage, state, saved, checkpoint)
+            note = _save_after_loss(err.missing, stage, self.state, self.saved, self.checkpoint)
             raise dist.LostProcess(str(err) + note, err.missing) from None
         finally:
             dist.on_lost(None)
             if bar is not None:
                 bar.close()
-            ck.close()
-        params = jax.device_get(state["params"])
-        step = int(jax.device_get(state["step"]))
-        summary["stages"][stage] = {
+            self.ck.close()
+        step = int(jax.device_get(self.state["step"]))
+        self.summary = {
             "updates": step, "buffer_s": t_buf, "update_s": t_upd,
-            "updates_run": len([r for r in rows if r["update"] > start and "loss" in r]),
-            "last": rows[-1] if rows else None,
+            "updates_run": len([r for r in self.rows if r["update"] > self.start and "loss" in r]),
+            "last": self.rows[-1] if self.rows else None,
             "buffer_entries": int(train_buf.alive.shape[0]), "buffer_alive": int(np.sum(jax.device_get(train_buf.alive))),
         }
-        if step < n_updates:
-            summary["interrupted"] = True
-            break
-    summary["params"] = params
-    return summary
+        self.interrupted = step < n
 
 
 def _save_after_loss(missing: tuple[int, ...], stage: str, state, saved: int, checkpoint) -> str:
