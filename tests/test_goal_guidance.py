@@ -323,39 +323,3 @@ def test_segment_blocked_matches_a_per_segment_reference():
         t = np.clip((pts[hit] - a[k]) @ ab / (ab @ ab), 0.0, 1.0)
         dmin = np.min(np.linalg.norm(pts[hit] - (a[k] + t[:, None] * ab), axis=1))
         assert got[k] == pytest.approx(np.clip((rho - dmin) / rho, 0.0, 1.0), abs=1e-9)
-
-
-def test_gauss_newton_stops_at_a_fixed_point_with_the_full_counts_result(x64):
-    """The loop stops once an iteration leaves every start where it was (bit for bit); the result
-    is then that of the full count exactly: one call of 12 iterations equals 12 calls of one
-    (each a single step of the same map), in float64 and float32, for cold and perturbed starts."""
-    sc = _f64(sweep.make_scenes(CFG, 1, 9, fixed=False, dtype=jnp.float32))
-    sc = jax.tree_util.tree_map(lambda a: a[0], sc)
-    stopped_early = 0
-    for dt in (jnp.float64, jnp.float32):
-        x = sc.start_state.astype(dt)
-        Kd = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt), K)
-        Gd = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt), GEOM)
-        proj = camera.project(Kd, kin.points_in_camera(x, Gd, sc.target_points.astype(dt)))
-        cP = goal.target_in_desired_camera(Kd, sc.s_star.astype(dt), sc.Z_star.astype(dt))
-        q0 = goal.initial_guess(x, proj.s, proj.visible, Kd, Gd, cP, sc.s_star.astype(dt))
-        args = (x, proj.s, proj.visible, Kd, Gd, cP, CFG.camera.min_depth)
-        one = jax.jit(lambda q: goal.gauss_newton(q, *args, 1))
-        full = jax.jit(lambda q: goal.gauss_newton(q, *args, 12))
-        batched = jax.jit(lambda q: goal.gauss_newton(q, *args, jnp.array([12, 3]), max_iterations=12))
-        one_b = jax.jit(lambda q: goal.gauss_newton(q, *args, jnp.array([1, 1]), max_iterations=1))
-        for dq in ([0.0, 0.0, 0.0, 0.0], [0.4, -0.3, 0.2, 0.05], [-1.0, 0.8, -0.4, 0.1]):
-            start = q0 + jnp.asarray(dq, dt)
-            seq = [start]
-            for _ in range(12):
-                seq.append(one(seq[-1]))
-            assert np.array_equal(np.asarray(full(start)), np.asarray(seq[-1]))
-            stopped_early += any(np.array_equal(np.asarray(seq[k]), np.asarray(seq[k - 1])) for k in range(1, 12))
-            # the two-start form (goal.estimate's cold and warm start) against single batched steps,
-            # the warm start frozen after its 3 (a batched program rounds apart from the one-start one)
-            q = jnp.stack([start, q0 + jnp.asarray([0.4, -0.3, 0.2, 0.05], dt)])
-            ref = q
-            for k in range(12):
-                ref = jnp.stack([one_b(ref)[0], one_b(ref)[1] if k < 3 else ref[1]])
-            assert np.array_equal(np.asarray(batched(q)), np.asarray(ref))
-    assert stopped_early > 0  # some solve reached its fixed point before 12 iterations: the early stop was exercised

@@ -179,23 +179,17 @@ def gauss_newton(q: Array, x: Array, s: Array, visible: Array, K: camera.Intrins
         qn = qq + scale * dq
         return jnp.where(jnp.all(jnp.isfinite(qn)), qn, qq)
 
+    if q.ndim == 1:
+        return jax.lax.fori_loop(0, iterations, lambda _, qq: gn_step(qq), q)
     step = gn_step
     for _ in range(q.ndim - 1):
         step = jax.vmap(step)
     its = jnp.asarray(iterations)
-    n = iterations if q.ndim == 1 else max_iterations
 
-    # The loop stops early once an iteration leaves every start bit for bit where it was: the
-    # Gauss-Newton map is a deterministic function of q, so from such a fixed point every later
-    # iterate is the same and the result is that of the full count, exactly. A converged solve
-    # reaches one in a few iterations in float64 (the cold start's 12 are a bound for the hard
-    # first steps), and a step's goal estimate was ~0.29 ms of its float64 time on one core.
-    def body(c):
-        i, qq, _ = c
-        qn = jnp.where((i < its)[..., None], step(qq), qq)
-        return i + 1, qn, jnp.any(qn != qq)
+    def body(i, qq):
+        return jnp.where((i < its)[..., None], step(qq), qq)
 
-    return jax.lax.while_loop(lambda c: (c[0] < n) & c[2], body, (jnp.zeros((), jnp.int32), q, jnp.asarray(True)))[1]
+    return jax.lax.fori_loop(0, max_iterations, body, q)
 
 
 def residual_px(q, x, s, visible, K, geom, cP_star, min_depth) -> Array:
