@@ -113,13 +113,15 @@ def _templates(cfg: Config, dtype):
     return params, cstate, obs
 
 
-# the diagnostics the deployed step returns (critic_*: adp.critic_health of the new state, for the guard)
-STEP_INFO = ("kappa", "td_delta", "qp_status", "flags", "critic_spread", "critic_asym")
+# the diagnostics the deployed step returns: these StepInfo fields, then adp.critic_health of the
+# new state (for the guard)
+_STEP_FIELDS = ("kappa", "td_delta", "qp_status", "flags")
+STEP_INFO = _STEP_FIELDS + ("critic_spread", "critic_asym")
 
 
 def _info(cstate, info) -> dict:
     spread, asym = adp.critic_health(cstate.critic, cstate.critic_eig)
-    return {**{k: getattr(info, k) for k in STEP_INFO[:4]}, "critic_spread": spread, "critic_asym": asym}
+    return {**{k: getattr(info, k) for k in _STEP_FIELDS}, "critic_spread": spread, "critic_asym": asym}
 
 
 def initial_carry(layout: packing.Layout, cstate) -> tuple:

@@ -17,7 +17,7 @@ from covg_jax.config import Config
 from covg_jax.control import adp, controller as ctl
 from covg_jax.learn.objectives import StepOut, closed_loop_costs
 from covg_jax.learn.settings import TrainConfig
-from covg_jax.learn.sharding import _map, over_slots, pad_dead, padded, sharded_map
+from covg_jax.learn.sharding import map_in_batches, over_slots, pad_dead, padded, sharded_map
 from covg_jax.model.scene import Scene
 from covg_jax.sim import episode as sim
 
@@ -95,9 +95,7 @@ def initial_slots(cfg: Config, params, scenes: Scene, key: Array) -> Slot:
 
 def _initial_slots(cfg: Config, params, scenes: Scene, keys: Array, faults) -> Slot:
     def one(sc, k, fp):
-        if fp is not None:
-            sc = sim.faulted_scene(cfg, fp, sc)
-        _, carry = sim.episode_fns(cfg, params, sc, k, cfg.sim.steps, faults=fp)[0]()
+        sc, _, carry = sim.episode_start(cfg, params, sc, k, cfg.sim.steps, fp)
         return Slot(scene=sc, key=k, faults=fp, carry=carry, k=jnp.zeros((), jnp.int32))
 
     return jax.vmap(one)(scenes, keys, faults)
@@ -124,7 +122,7 @@ def _collect_fn(cfg: Config, tc: TrainConfig, mesh):
 
         def local(p, x):
             sc, ks, fs = x
-            return _map(lambda sl: per_scene(p, sl), _initial_slots(cfg, p, sc, ks, fs), cfg.sim.map_batch)
+            return map_in_batches(lambda sl: per_scene(p, sl), _initial_slots(cfg, p, sc, ks, fs), cfg.sim.map_batch)
 
         return over_slots(local, mesh)(params, (scenes, keys, faults))
 

@@ -171,13 +171,12 @@ def load_train_config(path: str | Path, sets=None) -> tuple[Config, TrainConfig,
         if not isinstance(k, str):
             raise ConfigError(f"overrides.{k!r}", ov[k], "an override key is a dotted config path (a string)")
     train_raw = raw.get("train")
-    for k, v in parsed.items():
-        if k.startswith("train."):
-            if train_raw is not None and not isinstance(train_raw, dict):
-                break  # train_config_from_dict names the bad section
-            train_raw = set_dotted(train_raw or {}, k[len("train."):], v)
-        else:
-            ov = {**ov, k: v}
+    train_sets = {k[len("train."):]: v for k, v in parsed.items() if k.startswith("train.")}
+    ov = {**ov, **{k: v for k, v in parsed.items() if not k.startswith("train.")}}
+    if train_sets and train_raw is not None and not isinstance(train_raw, dict):
+        raise ConfigError("train", train_raw, "must be a mapping")
+    for k, v in train_sets.items():
+        train_raw = set_dotted(train_raw or {}, k, v)
     if ov:
         cfg = cfg_replace(cfg, **ov)
     tc = train_config_from_dict(train_raw)

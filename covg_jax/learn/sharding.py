@@ -10,7 +10,8 @@ from jax import Array
 from covg_jax.sim import episode as sim
 
 
-def _map(f, xs, batch: int):
+def map_in_batches(f, xs, batch: int):
+    """``f`` over the leading axis of ``xs``: ``lax.map`` in vmapped batches of ``batch`` (at most the length)."""
     n = jax.tree_util.tree_leaves(xs)[0].shape[0]
     return jax.lax.map(f, xs, batch_size=max(1, min(batch, n)))
 
@@ -48,4 +49,4 @@ def over_slots(local, mesh):
 def sharded_map(f, mesh, replicated, per_slot, batch: int):
     """``f(replicated, one_slot)`` over the slots, split over ``mesh`` (:func:`over_slots`), on
     each device a ``lax.map`` of ``batch`` slots at a time."""
-    return over_slots(lambda rep, xs: _map(lambda x: f(rep, x), xs, batch), mesh)(replicated, per_slot)
+    return over_slots(lambda rep, xs: map_in_batches(lambda x: f(rep, x), xs, batch), mesh)(replicated, per_slot)

@@ -465,15 +465,19 @@ def _over_scenes(cfg: Config, f, *xs):
     return jax.vmap(g)(xs)
 
 
+def episode_start(cfg: Config, params, scene: Scene, key: Array, steps: int, faults=None):
+    """``(scene, head, carry)`` of one episode at t = 0: the scene with the taught s* of a faulted
+    episode (:func:`faulted_scene`) and :func:`episode_fns`'s ``init``; what a sweep's chunk and a
+    training slot start from."""
+    if faults is not None:
+        scene = faulted_scene(cfg, faults, scene)
+    head, carry = episode_fns(cfg, params, scene, key, steps, faults=faults)[0]()
+    return scene, head, carry
+
+
 def _chunk_init(cfg: Config, steps: int, params, scenes: Scene, keys: Array, faults=None):
     """``(scenes, head, carry)`` of a chunk at t = 0 (``scenes`` with the taught s* of faulted episodes)."""
-    def one(scene, key, fp):
-        if fp is not None:
-            scene = faulted_scene(cfg, fp, scene)
-        head, carry = episode_fns(cfg, params, scene, key, steps, faults=fp)[0]()
-        return scene, head, carry
-
-    return _over_scenes(cfg, one, scenes, keys, faults)
+    return _over_scenes(cfg, lambda sc, k, fp: episode_start(cfg, params, sc, k, steps, fp), scenes, keys, faults)
 
 
 def _chunk_segment(cfg: Config, steps: int, seg: int, params, scenes: Scene, keys: Array, faults, carry, k0: Array):
