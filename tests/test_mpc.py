@@ -114,26 +114,35 @@ def test_gradient_through_qp_matches_finite_differences():
 
     tight = replace(CFG, **{"controller.qp.tol": 1e-14, "controller.qp.max_iter": 45})  # low FD noise
 
-    def first_input(weights, L_safe):
+    def first_input(weights, L_safe, s, x):
         p = params.replace(rbf=params.rbf.replace(weights=weights))
         c = ctl.with_critic(cs, cs.critic.replace(L_safe=L_safe))
-        _, _, info = ctl.step(tight, p, c, obs, scene.s_star, scene.Z_star)
+        _, _, info = ctl.step(tight, p, c, obs.replace(s=s, state=x), scene.s_star, scene.Z_star)
         return info.plan[0, 0] + 0.5 * info.plan[0, 1] + 0.2 * info.plan[1, 2] + jnp.sum(info.plan[-1] ** 2)
 
-    w0, L0 = params.rbf.weights, cs.critic.L_safe
+    # the features and the odometry state are arguments too: reverse mode then flows through the
+    # goal estimate's Gauss-Newton loop and the guidance, as it does in a training window (where
+    # the next observation depends on the parameters); a while_loop there (no reverse mode) fails
+    # here, where a gradient w.r.t. the parameters alone never reaches it
+    a0 = (params.rbf.weights, cs.critic.L_safe, obs.s, obs.state)
     # one program for the gradient and the differences' values (a second one for the plain
-    # forward pass compiled the whole step again)
-    value_and_grad = jax.jit(jax.value_and_grad(first_input, argnums=(0, 1)))
-    _, (gw, gL) = value_and_grad(w0, L0)
-    f = lambda w, L: value_and_grad(w, L)[0]  # noqa: E731
+    # forward pass compiled the whole step again), compiled at XLA's default optimization level:
+    # at the suite's -O0 (tests/conftest.py) XLA:CPU gives NaN for the observation's gradient of
+    # this program (finite and equal to an op-by-op evaluation at -O2, which the library and the
+    # slow tier's training run with)
+    value_and_grad = jax.jit(jax.value_and_grad(first_input, argnums=(0, 1, 2, 3))).lower(*a0).compile(
+        compiler_options={"xla_backend_optimization_level": 2})
+    _, g = value_and_grad(*a0)
+    assert float(jnp.linalg.norm(g[2])) > 0 and float(jnp.linalg.norm(g[3])) > 0  # the observation moves the plan
+    f = lambda *a: value_and_grad(*a)[0]  # noqa: E731
     rng = np.random.default_rng(0)
     for _ in range(3):
-        dw = jnp.asarray(rng.normal(size=w0.shape))
-        dL = rng.normal(size=L0.shape)
-        dL = jnp.asarray(dL + dL.T)
+        d = [rng.normal(size=a.shape) for a in a0]
+        d[1] = d[1] + d[1].T
+        d[2], d[3] = 1e-2 * d[2], 1e-3 * d[3]  # px and m, rad: a small move of the view
         h = 1e-4
-        fd = (f(w0 + h * dw, L0 + h * dL) - f(w0 - h * dw, L0 - h * dL)) / (2 * h)
-        an = jnp.sum(gw * dw) + jnp.sum(gL * dL)
+        fd = (f(*[a + h * b for a, b in zip(a0, d)]) - f(*[a - h * b for a, b in zip(a0, d)])) / (2 * h)
+        an = sum(jnp.sum(ga * b) for ga, b in zip(g, d))
         np.testing.assert_allclose(an, fd, rtol=1e-4, atol=1e-7)
 
 
