@@ -102,6 +102,32 @@ def test_centred_ranks_shape_fitness_and_share_ties():
     assert abs(es.centred_ranks(np.arange(8.0)).sum()) < 1e-12
 
 
+def test_a_scene_without_an_oracle_path_is_left_out_of_the_fitness_not_a_nan_in_theta():
+    """A dense generation of 256 scenes held one scene without an oracle path: its SPL is NaN, and
+    it made the fitness, the update and theta NaN for the rest of that run. Such a scene (or a
+    rejected draw) now counts for no member; a non-finite fitness skips the update."""
+    from types import SimpleNamespace
+
+    esc = build_dataclass(es.ESConfig, {"w_final_error": 0.5}, "es")
+    n = 4
+    b = SimpleNamespace(run_cfg=CFG, steps=100, oracle_length_m=np.array([2.0, np.inf, 3.0, 2.5]),
+                        scored=np.array([True, False, True, False]))  # the 4th: a rejected draw
+    m = SimpleNamespace(success=np.array([True, True, False, True]), collision=np.zeros(n, bool),
+                        path_length_m=np.array([2.2, 4.0, 1.0, 2.5]), time_to_success_s=np.array([3.0, 4.0, np.nan, 2.0]),
+                        final_error_px=np.array([2.0, 1.0, np.nan, 3.0]))
+    r = es.rewards_of(esc, b, m)
+    assert np.isnan(r["reward"][1]) and np.isnan(r["reward"][3]) and np.all(np.isfinite(r["reward"][[0, 2]]))
+    fit, succ = es.fitness(r)
+    assert fit == pytest.approx(np.mean(r["reward"][[0, 2]])) and succ == 0.5
+    # the first scene: success + SPL 2 / 2.2 + the time term (1 - 3 / 5 s) - 0.5 x (2 px / 10 px)
+    assert r["reward"][0] == pytest.approx(1 + 2 / 2.2 + (1 - 3.0 / 5.0) - 0.5 * 0.2)
+    assert np.all(np.isnan(es.fitness({**r, "scored": np.zeros(n, bool)})))
+    eps = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    assert es.es_gradient(np.array([1.0, np.nan, 0.0, 0.5]), eps, 0.5, "centered") is None
+    g = es.es_gradient(np.array([1.0, 0.0, 0.0, 0.0]), eps, 0.5, "centered")  # member 0 best: step along +e0
+    np.testing.assert_allclose(g, [-(0.75 + 0.25) / 2.0, 0.0])
+
+
 @pytest.mark.parametrize("field,value,word", [("population", 3, "even"), ("what", "both", "what"), ("sigma", 0.0, "sigma"),
                                               ("schedules", ["goal_gain", "nosuch"], "es.schedules"), ("schedules", [], "es.schedules"),
                                               ("features", ["m_motion", "m_motion"], "es.features"), ("shaping", "zscore", "shaping")])

@@ -194,6 +194,7 @@ class Batch:
     faults: object
     oracle_length_m: np.ndarray
     steps: int
+    scored: np.ndarray  # (n,) bool: a valid scene with an oracle path (SPL is defined); the others do not count
 
 
 def make_batch(d: Distribution, n: int, seed: int, steps: int = 0, dtype=jnp.float32) -> Batch:
@@ -203,13 +204,23 @@ def make_batch(d: Distribution, n: int, seed: int, steps: int = 0, dtype=jnp.flo
     keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 2), n)
     fp = flt.for_config(cfg, keys, dtype)
     run_cfg = sweep.run_config(cfg)  # one compiled program for every family of the same rates and sensors
-    _, L = scoring.oracle_references(run_cfg, sc)
-    return Batch(d, run_cfg, sc, keys, fp, L, steps or cfg.sim.steps)
+    solvable, L = scoring.oracle_references(run_cfg, sc)
+    scored = np.asarray(sc.valid, bool) & np.asarray(solvable, bool) & np.isfinite(L)
+    return Batch(d, run_cfg, sc, keys, fp, L, steps or cfg.sim.steps, scored)
 
 
 def episode_rewards(esc: ESConfig, b: Batch, params: ctl.ControllerParams) -> dict[str, np.ndarray]:
-    """Per-episode reward and its parts for ``params`` on batch ``b``."""
+    """Per-episode reward and its parts for ``params`` on batch ``b`` (:func:`rewards_of`)."""
     m = sim.run_batch(b.run_cfg, params, b.scenes, b.keys, steps=b.steps, mesh=sim.scene_mesh(), faults=b.faults)
+    return rewards_of(esc, b, m)
+
+
+def rewards_of(esc: ESConfig, b: Batch, m) -> dict[str, np.ndarray]:
+    """The reward of every episode from its metrics ``m`` (``sim.run_batch``'s): NaN for a scene
+    that is not ``b.scored`` (rejected, or without an oracle path: its SPL is undefined), which
+    every member shares, so the fitness (:func:`fitness`) leaves it out for all of them alike.
+    (A dense generation of 256 scenes held one such scene; its NaN reward made the whole
+    generation's fitness, the update and theta NaN for the rest of the run.)"""
     success = np.asarray(m.success, bool)
     collision = np.asarray(m.collision, bool)
     spl = scoring.spl(success, m.path_length_m, b.oracle_length_m)
@@ -218,7 +229,30 @@ def episode_rewards(esc: ESConfig, b: Batch, params: ctl.ControllerParams) -> di
     r = (esc.w_success * success + esc.w_spl * spl + esc.w_time * success * (1.0 - np.minimum(t, T) / T)
          - esc.w_collision * collision
          - esc.w_final_error * success * np.clip(np.nan_to_num(np.asarray(m.final_error_px, float), nan=10.0) / 10.0, 0.0, 1.0))
-    return {"reward": r, "success": success, "spl": spl, "collision": collision, "time_to_success_s": np.where(success, t, np.nan)}
+    r = np.where(b.scored, r, np.nan)
+    return {"reward": r, "success": success, "spl": spl, "collision": collision, "time_to_success_s": np.where(success, t, np.nan),
+            "scored": np.asarray(b.scored, bool)}
+
+
+def fitness(rewards: dict) -> tuple[float, float]:
+    """``(mean reward, success rate)`` over the scored episodes (NaN, NaN if none is scored)."""
+    k = rewards["scored"]
+    if not np.any(k):
+        return float("nan"), float("nan")
+    return float(np.mean(rewards["reward"][k])), float(np.mean(rewards["success"][k]))
+
+
+def es_gradient(fit: np.ndarray, eps: np.ndarray, sigma: float, shaping: str) -> np.ndarray | None:
+    """The ES descent direction of -fitness from the members' fitness ``fit`` (population,) and
+    their perturbations ``eps`` (population, dim): centred ranks or centred rewards (``shaping``).
+    None where a fitness or the result is not finite: the run then skips the update (theta and
+    Adam's state unchanged) rather than carrying a NaN into every later generation."""
+    fit = np.asarray(fit, float)
+    if not np.all(np.isfinite(fit)):
+        return None
+    w = centred_ranks(fit) if shaping == "ranks" else fit - fit.mean()
+    grad = -(w @ eps) / (len(fit) * sigma)
+    return grad if np.all(np.isfinite(grad)) else None
 
 
 def centred_ranks(x: np.ndarray) -> np.ndarray:
@@ -286,17 +320,18 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
             fit = np.zeros(esc.population)
             succ = np.zeros(esc.population)
             for i in range(esc.population):
-                r = episode_rewards(esc, b, params_of(esc, base, theta + esc.sigma * eps[i]))
-                fit[i], succ[i] = float(np.mean(r["reward"])), float(np.mean(r["success"]))
-            w = centred_ranks(fit) if esc.shaping == "ranks" else fit - fit.mean()
-            grad = -(w @ eps) / (esc.population * esc.sigma)  # descent direction of -fitness
-            upd, opt_state = opt.update(jnp.asarray(grad, jnp.float32), state["opt_state"], state["theta"])
-            new_theta = optax.apply_updates(state["theta"], upd)
-            state = _state(new_theta, opt_state, g + 1)
+                fit[i], succ[i] = fitness(episode_rewards(esc, b, params_of(esc, base, theta + esc.sigma * eps[i])))
+            grad = es_gradient(fit, eps, esc.sigma, esc.shaping)  # descent direction of -fitness
+            if grad is None:  # skipped: theta and the optimizer state stay
+                state = _state(state["theta"], state["opt_state"], g + 1)
+            else:
+                upd, opt_state = opt.update(jnp.asarray(grad, jnp.float32), state["opt_state"], state["theta"])
+                state = _state(optax.apply_updates(state["theta"], upd), opt_state, g + 1)
             ck.save(g + 1, state)
-            rec.update(family=dists[fi].name, fitness_mean=float(fit.mean()), fitness_max=float(fit.max()),
-                       success_mean=float(succ.mean()), grad_norm=float(np.linalg.norm(grad)),
-                       theta_norm=float(np.linalg.norm(np.asarray(new_theta))), wall_s=round(time.perf_counter() - t0, 1))
+            rec.update(family=dists[fi].name, scored_scenes=int(np.sum(b.scored)), skipped=grad is None,
+                       fitness_mean=float(fit.mean()), fitness_max=float(fit.max()),
+                       success_mean=float(succ.mean()), grad_norm=float("nan") if grad is None else float(np.linalg.norm(grad)),
+                       theta_norm=float(np.linalg.norm(np.asarray(state["theta"]))), wall_s=round(time.perf_counter() - t0, 1))
             with open(hist_path, "a") as f:
                 f.write(json.dumps(rec) + "\n")
             done += 1
@@ -324,11 +359,12 @@ def validate(esc: ESConfig, val: list[Batch], base: ctl.ControllerParams, theta)
     """Held-out closed-loop figures of the mean theta, over every family's validation scenes."""
     parts = [episode_rewards(esc, b, params_of(esc, base, theta)) for b in val]
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    out = {"val_reward": float(np.mean(cat["reward"])), "val_success": float(np.mean(cat["success"])),
-           "val_spl": float(np.mean(cat["spl"])), "val_collision": float(np.mean(cat["collision"]))}
+    k = cat["scored"]  # the scored scenes only (a scene without an oracle path has no SPL)
+    out = {"val_reward": float(np.mean(cat["reward"][k])), "val_success": float(np.mean(cat["success"][k])),
+           "val_spl": float(np.mean(cat["spl"][k])), "val_collision": float(np.mean(cat["collision"][k]))}
     by_name: dict = {}
     for b, p in zip(val, parts):  # a family listed twice (weighted round robin) pools its scenes
-        by_name.setdefault(b.dist.name, []).append(p["success"])
+        by_name.setdefault(b.dist.name, []).append(p["success"][p["scored"]])
     for name, xs in by_name.items():
         out[f"val_success_{name}"] = float(np.mean(np.concatenate(xs)))
     return out
@@ -373,5 +409,6 @@ def write_curves(out: Path) -> None:
     plt.close(fig)
 
 
-__all__ = ["ESConfig", "Distribution", "theta_size", "initial_theta", "params_of", "make_batch", "episode_rewards",
+__all__ = ["ESConfig", "Distribution", "theta_size", "initial_theta", "params_of", "make_batch", "episode_rewards", "rewards_of",
+           "fitness", "es_gradient",
            "centred_ranks", "train_es", "validate", "write_curves"]
