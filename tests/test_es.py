@@ -191,7 +191,7 @@ def test_a_gated_context_acts_only_where_its_feature_senses_something():
         context.gated({"goal_gain": 0.5}, base, "m_nosuch")
 
 
-@pytest.mark.parametrize("name", ["train_es", "train_es_constant", "train_es_affine", "train_es_motion"])
+@pytest.mark.parametrize("name", ["train_es", "train_es_constant", "train_es_affine", "train_es_motion", "train_es_motion_4096"])
 def test_every_shipped_es_training_file_loads(name):
     from pathlib import Path
 
