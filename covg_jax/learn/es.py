@@ -204,9 +204,8 @@ def make_batch(d: Distribution, n: int, seed: int, steps: int = 0, dtype=jnp.flo
     keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 2), n)
     fp = flt.for_config(cfg, keys, dtype)
     run_cfg = sweep.run_config(cfg)  # one compiled program for every family of the same rates and sensors
-    solvable, L = scoring.oracle_references(run_cfg, sc)
-    scored = np.asarray(sc.valid, bool) & np.asarray(solvable, bool) & np.isfinite(L)
-    return Batch(d, run_cfg, sc, keys, fp, L, steps or cfg.sim.steps, scored)
+    _, L = scoring.oracle_references(run_cfg, sc)  # +inf where the oracle has no path
+    return Batch(d, run_cfg, sc, keys, fp, L, steps or cfg.sim.steps, np.asarray(sc.valid, bool) & np.isfinite(L))
 
 
 def episode_rewards(esc: ESConfig, b: Batch, params: ctl.ControllerParams) -> dict[str, np.ndarray]:
@@ -231,7 +230,7 @@ def rewards_of(esc: ESConfig, b: Batch, m) -> dict[str, np.ndarray]:
          - esc.w_final_error * success * np.clip(np.nan_to_num(np.asarray(m.final_error_px, float), nan=10.0) / 10.0, 0.0, 1.0))
     r = np.where(b.scored, r, np.nan)
     return {"reward": r, "success": success, "spl": spl, "collision": collision, "time_to_success_s": np.where(success, t, np.nan),
-            "scored": np.asarray(b.scored, bool)}
+            "scored": b.scored}
 
 
 def fitness(rewards: dict) -> tuple[float, float]:
@@ -360,7 +359,8 @@ def validate(esc: ESConfig, val: list[Batch], base: ctl.ControllerParams, theta)
     parts = [episode_rewards(esc, b, params_of(esc, base, theta)) for b in val]
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     k = cat["scored"]  # the scored scenes only (a scene without an oracle path has no SPL)
-    out = {"val_reward": float(np.mean(cat["reward"][k])), "val_success": float(np.mean(cat["success"][k])),
+    reward, success = fitness(cat)
+    out = {"val_reward": reward, "val_success": success,
            "val_spl": float(np.mean(cat["spl"][k])), "val_collision": float(np.mean(cat["collision"][k]))}
     by_name: dict = {}
     for b, p in zip(val, parts):  # a family listed twice (weighted round robin) pools its scenes
