@@ -52,11 +52,19 @@ def ibvs_rollout(fp):
 # --------------------------------------------------------------------------------------------
 # zero faults == the fault-free program, bit for bit
 # --------------------------------------------------------------------------------------------
+def _at_xla_defaults(f, *args):
+    """``f(*args)`` jitted at XLA's default backend optimization level, as the library runs it. Two
+    different programs (with and without the faults path) agree bit for bit there; at the suite's
+    -O0 (tests/conftest.py) XLA:CPU may round one multiply-add of one program differently (1 ulp
+    of ``final_corridor_m``, seen after the packed StepInfo changed the program's layout)."""
+    return jax.jit(f).lower(*args).compile(compiler_options={"xla_backend_optimization_level": 2})(*args)
+
+
 def _zero_faults_rollout_is_bit_identical(method):
     cfg = controllers.configure(IBVS, method)
     params = ctl.init_params(cfg, F64)
-    plain = sim.rollout(cfg, params, SCENE, KEY, STEPS)
-    zero = sim.rollout(cfg, params, SCENE, KEY, STEPS, ZERO)
+    plain = _at_xla_defaults(lambda p: sim.rollout(cfg, p, SCENE, KEY, STEPS), params)
+    zero = _at_xla_defaults(lambda p, fp: sim.rollout(cfg, p, SCENE, KEY, STEPS, fp), params, ZERO)
     assert leaves_equal(plain, zero)
     assert np.any(np.asarray(plain[0].u) != 0)  # the episode did something
 

@@ -91,29 +91,85 @@ class ControllerState:
     critic_eig: adp.CriticEig  # eigendecomposition of ``critic`` (carried: one eigh per step; ``with_critic``)
 
 
+# StepInfo's fields, in its two packed arrays (issue 29: a jitted call pays about 5 us per output
+# buffer, so 21 diagnostics as 21 buffers cost the step ~0.1 ms): the real-valued ones in one array
+# of the step's dtype ("H": the horizon), the counts and flags in one int32 array
+INFO_REAL = (("qp_violation", ()), ("kappa", ()), ("margins", (4,)), ("theta_ref", ()), ("delta_oa", ()), ("f_net", ()),
+             ("d_min", ()), ("m_c", ()), ("td_delta", ()), ("depth", (4,)), ("stage_cost", ()), ("plan", ("H", 4)),
+             ("v_ref", ()), ("goal_xy", (2,)), ("goal_v", (2,)), ("schedule", (len(context.SCHEDULES),)),
+             ("motion_residual", ()))
+INFO_COUNTS = ("qp_status", "qp_iterations", "fallback", "flags")
+INFO_FIELDS = tuple(n for n, _ in INFO_REAL) + INFO_COUNTS
+
+
+def _info_layout(horizon: int) -> dict[str, tuple[int, tuple[int, ...]]]:
+    """name -> (offset, shape) in StepInfo.real for a horizon."""
+    out, o = {}, 0
+    for name, shape in INFO_REAL:
+        shp = tuple(horizon if d == "H" else d for d in shape)
+        out[name] = (o, shp)
+        o += math.prod(shp)
+    return out
+
+
 @struct.dataclass
 class StepInfo:
-    qp_status: Array
-    qp_iterations: Array
-    qp_violation: Array
-    fallback: Array
-    flags: Array
-    kappa: Array
-    margins: Array
-    theta_ref: Array
-    delta_oa: Array
-    f_net: Array
-    d_min: Array
-    m_c: Array
-    td_delta: Array
-    depth: Array
-    stage_cost: Array
-    plan: Array
-    v_ref: Array  # speed reference of the guidance (0 for VICG and the baselines)
-    goal_xy: Array  # (2,) the base goal the controller steers to (NaN where it has none)
-    goal_v: Array  # (2,) the goal's estimated world velocity (m/s; 0 for VICG and the baselines)
-    schedule: Array  # (5,) the context map's schedules (context.SCHEDULES; neutral for VICG and the baselines)
-    motion_residual: Array  # the low-passed motion residual the context map sees (D11; 0 for VICG and the baselines)
+    """The step's diagnostics (fields: :data:`INFO_FIELDS`, read as attributes, e.g. ``info.d_min``,
+    ``info.plan`` (..., H, 4), ``info.fallback`` bool) packed in two arrays with any leading axes
+    (stacked over steps or scenes). Build one with :meth:`of`.
+
+    qp_status, qp_iterations, qp_violation, fallback, flags: the QP's outcome (``FLAG_*`` bits);
+    kappa, margins: eq. 43-44; theta_ref, delta_oa, f_net: the heading reference and VICG's terms;
+    d_min, m_c: clearance and corridor margin; td_delta: the TD error; depth: the QP's depths;
+    stage_cost: eq. 47's c_k; plan: the QP's plan; v_ref: the guidance's speed (0 for VICG and the
+    baselines); goal_xy: the base goal (NaN where there is none); goal_v: the goal's world velocity;
+    schedule: the context map's schedules (context.SCHEDULES); motion_residual: D11's r."""
+
+    real: Array  # (..., 28 + 4 H) the real-valued fields (INFO_REAL order)
+    counts: Array  # (..., 4) int32: qp_status, qp_iterations, fallback, flags
+    horizon: int = struct.field(pytree_node=False, default=10)
+
+    @classmethod
+    def of(cls, horizon: int, dtype, **fields) -> "StepInfo":
+        """The packed info from every field of :data:`INFO_FIELDS` (unbatched values)."""
+        missing = set(INFO_FIELDS) - set(fields)
+        extra = set(fields) - set(INFO_FIELDS)
+        if missing or extra:
+            raise TypeError(f"StepInfo.of: missing {sorted(missing)}, unknown {sorted(extra)}")
+        lay = _info_layout(horizon)
+        parts = []
+        for name, _ in INFO_REAL:
+            v = jnp.asarray(fields[name], dtype)
+            if v.shape != lay[name][1]:
+                raise ValueError(f"StepInfo.{name}: shape {v.shape}, expected {lay[name][1]}")
+            parts.append(v.reshape(-1))
+        counts = jnp.stack([jnp.asarray(fields[n]).astype(jnp.int32).reshape(()) for n in INFO_COUNTS])
+        return cls(real=jnp.concatenate(parts), counts=counts, horizon=horizon)
+
+    def fields(self) -> dict[str, Array]:
+        """Every field by name (:data:`INFO_FIELDS`)."""
+        return {n: getattr(self, n) for n in INFO_FIELDS}
+
+
+def _real_field(name: str):
+    def get(self: StepInfo) -> Array:
+        o, shp = _info_layout(self.horizon)[name]
+        lead = self.real.shape[:-1]
+        return self.real[..., o:o + math.prod(shp)].reshape(lead + shp)
+    return property(get, doc=f"StepInfo.{name} (a view of ``real``)")
+
+
+def _count_field(i: int, as_bool: bool):
+    def get(self: StepInfo) -> Array:
+        v = self.counts[..., i]
+        return v != 0 if as_bool else v
+    return property(get)
+
+
+for _name, _ in INFO_REAL:
+    setattr(StepInfo, _name, _real_field(_name))
+for _i, _name in enumerate(INFO_COUNTS):
+    setattr(StepInfo, _name, _count_field(_i, _name == "fallback"))
 
 
 def init_params(cfg: Config, dtype=jnp.float32) -> ControllerParams:
@@ -491,7 +547,8 @@ def step(
         motion_residual=pre.motion_residual,
         critic_eig=pre.critic_eig,
     )
-    info = StepInfo(
+    info = StepInfo.of(
+        c.horizon, dtype,
         qp_status=sol.status,
         qp_iterations=sol.iterations,
         qp_violation=sol.primal_violation,

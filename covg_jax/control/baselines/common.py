@@ -129,7 +129,7 @@ def info(cfg: Config, dtype, **fields) -> ctl.StepInfo:
         schedule=ctl.schedule_array(context.neutral(dtype)), motion_residual=z,
     )
     base.update(fields)
-    return ctl.StepInfo(**base)
+    return ctl.StepInfo.of(H, dtype, **base)
 
 
 def advance(bstate: BaselineState, san: Sanitised, est: depth.DepthEstimate, u: Array, **extra) -> BaselineState:
