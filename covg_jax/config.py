@@ -474,7 +474,8 @@ class GuidanceConfig:
     k_free: float = _f(1.0, gt=0.0)  # v_ref <= k_free (free - stop_margin), 1/s
     k_goal: float = _f(1.5, gt=0.0)  # v_ref <= k_goal |g - p|, 1/s
     near_radius: float = _f(1.0, ge=0.0)  # m: go straight for the goal within this, when the way is free
-    arrive_radius: float = _f(0.2, ge=0.0)  # m: the heading is left free within this (D12; 0.02 before)
+    arrive_radius: float = _f(0.2, ge=0.0)  # m: the heading is left free within this of a goal at rest (D12; 0.02 before)
+    arrive_speed: float = _f(0.2, ge=0.0)  # m/s: the arrive zone shrinks linearly to 0 as the goal's speed reaches this (0: never)
     q_speed: float = _f(2.0, ge=0.0)  # weight of (v_i - v_ref)^2 in the QP
     base_tracking: float = _f(0.0, ge=0.0, le=1.0)  # base columns of the feature-tracking cost (1: eq. 24 as printed)
     terminal_base_tracking: float = _f(0.0, ge=0.0, le=1.0)  # base columns of the terminal (critic) cost, eq. 38 (D9)

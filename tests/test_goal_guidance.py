@@ -88,6 +88,27 @@ def test_guidance_goes_straight_when_the_way_is_free(bearing, dist, heading_off)
     assert float(out.v_ref) >= 0.0
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-3.0, 3.0), st.floats(0.0, 0.19), st.floats(-3.0, 3.0), st.floats(0.0, 0.5))
+def test_heading_is_left_free_near_a_goal_at_rest_only(bearing, dist, heading, goal_speed):
+    """D12: within arrive_radius of a goal at rest the heading reference is the current heading
+    (weight 0), whichever side the goal is on; the zone shrinks linearly with the goal's speed and
+    is gone at arrive_speed (a moving target is followed with the heading)."""
+    gc = CFG.controller.guidance
+    pose = jnp.asarray([0.0, 0.0, heading])
+    g = dist * jnp.asarray([np.cos(bearing), np.sin(bearing)])
+    v_g = goal_speed * jnp.asarray([np.cos(bearing + 1.0), np.sin(bearing + 1.0)])
+    out = guidance.guide(gc, pose, g, jnp.zeros((5, 2)), jnp.zeros(5, bool), jnp.asarray(bearing), jnp.asarray(0.0),
+                         jnp.asarray(False), 0.45, np.pi / 2, 0.8, 2.6, goal_velocity=v_g)
+    r_arrive = gc.arrive_radius * max(0.0, 1.0 - goal_speed / gc.arrive_speed)
+    if dist <= r_arrive - 1e-6:
+        assert float(out.heading_weight) == 0.0
+        assert abs(float(guidance.wrap(out.theta_ref - heading))) < 1e-5
+    elif dist > r_arrive + 1e-6:
+        assert float(out.heading_weight) == 1.0
+    assert float(out.v_ref) >= 0.0
+
+
 def test_guidance_never_picks_a_blocked_heading_and_keeps_its_side():
     # a wall across the way to the goal, open at both ends: a side is chosen, the straight
     # heading is not, and the next call with the same scene keeps the side

@@ -172,7 +172,13 @@ def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Arra
     err = wrap(theta_ref - th)
     align = jnp.maximum(jnp.cos(err), 0.0)
     v_far = jnp.minimum(jnp.minimum(v_max, cfg.k_free * jnp.maximum(free - cfg.stop_margin, 0.0)), k_goal * dg) * align**2
-    arrive = dg <= cfg.arrive_radius
+    # D12: the heading is left free near a goal at rest; the zone shrinks to nothing as the goal's
+    # estimated speed reaches arrive_speed (a moving target is followed with the heading)
+    r_arrive = cfg.arrive_radius
+    if goal_velocity is not None and cfg.arrive_speed > 0:
+        speed_g = safe_norm(goal_velocity)
+        r_arrive = cfg.arrive_radius * jnp.clip(1.0 - speed_g / cfg.arrive_speed, 0.0, 1.0)
+    arrive = dg <= r_arrive
     # polar go-to-point: the speed follows the goal's projection on the heading (never backwards)
     v_near = jnp.minimum(v_max, k_goal * dg) * jnp.maximum(jnp.cos(wrap(bearing - th)), 0.0)
     v_ref = jnp.minimum(jnp.where(near | arrive, v_near, v_far) * speed_scale, v_max)
