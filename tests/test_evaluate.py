@@ -164,6 +164,10 @@ def test_tiny_end_to_end(tmp_path, capsys):
     assert len(rows) == 1 + 2 * 2
     strip = lambda r: r.split(",", 3)[3]  # noqa: E731 (family, method, spec cut off)
     assert strip(rows[1]) == strip(rows[3]) and strip(rows[2]) == strip(rows[4])
+    back = ev.read_per_scene(out / "per_scene.csv")["tiny"]  # read back as written (experiments/pair_evaluations.py)
+    assert set(back) == {"IBVS (Z*)", "twin"} and back["twin"]["valid"].dtype == bool and back["twin"]["steps"].dtype.kind == "i"
+    again = ev.method_summary(back["twin"], back["IBVS (Z*)"], back["twin"]["valid"])
+    assert again["success"] == twin["success"] and again["reasons"] == twin["reasons"] and again["scenes"] == twin["scenes"]
     md = (out / "evaluate.md").read_text()
     assert "## tiny" in md and "(reference)" in md and "evaluate.png" in md
     ev.render(out)  # the report re-rendered from evaluate.json is the same

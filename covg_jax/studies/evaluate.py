@@ -663,6 +663,24 @@ def _jsonable(x):
 # --------------------------------------------------------------------------------------------
 # outputs
 # --------------------------------------------------------------------------------------------
+_BOOL_FIELDS = ("valid", "success", "collision", "oracle_solvable", "reached_goal")
+
+
+def read_per_scene(path: str | Path) -> dict[str, dict[str, dict[str, np.ndarray]]]:
+    """``per_scene.csv`` read back as :func:`write_per_scene` got it: family -> method label ->
+    field (:data:`PER_SCENE_FIELDS`) -> per-scene array (blank cells NaN)."""
+    out: dict = {}
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            m = out.setdefault(r["family"], {}).setdefault(r["method"], {f: [] for f in PER_SCENE_FIELDS})
+            for f in PER_SCENE_FIELDS:
+                m[f].append(r[f])
+    conv = {f: (lambda c: np.asarray(c) == "1") for f in _BOOL_FIELDS}
+    conv.update(reason=np.asarray, steps=lambda c: np.asarray(c, int))
+    as_float = lambda c: np.asarray([float(x) if x != "" else np.nan for x in c])
+    return {fam: {lab: {f: conv.get(f, as_float)(c) for f, c in m.items()} for lab, m in by.items()} for fam, by in out.items()}
+
+
 def write_per_scene(path: Path, per_scene: dict, specs) -> None:
     """One row per family, method and scene."""
     spec_of = {s.label: s.spec for s in specs}
