@@ -31,6 +31,7 @@ e~^T W e~ + u^T R u + beta wrap(theta - theta_ref)^2 (e~ = e / pixel_scale).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -102,6 +103,11 @@ INFO_COUNTS = ("qp_status", "qp_iterations", "fallback", "flags")
 INFO_FIELDS = tuple(n for n, _ in INFO_REAL) + INFO_COUNTS
 
 
+_INFO_FIXED = sum(math.prod(s) for _, s in INFO_REAL if "H" not in s)  # real entries that do not grow with H
+_INFO_PER_H = sum(math.prod(d for d in s if d != "H") for _, s in INFO_REAL if "H" in s)
+
+
+@functools.lru_cache(maxsize=None)
 def _info_layout(horizon: int) -> dict[str, tuple[int, tuple[int, ...]]]:
     """name -> (offset, shape) in StepInfo.real for a horizon."""
     out, o = {}, 0
@@ -127,7 +133,11 @@ class StepInfo:
 
     real: Array  # (..., 28 + 4 H) the real-valued fields (INFO_REAL order)
     counts: Array  # (..., 4) int32: qp_status, qp_iterations, fallback, flags
-    horizon: int = struct.field(pytree_node=False, default=10)
+
+    @property
+    def horizon(self) -> int:
+        """H, from the length of ``real``."""
+        return (self.real.shape[-1] - _INFO_FIXED) // _INFO_PER_H
 
     @classmethod
     def of(cls, horizon: int, dtype, **fields) -> "StepInfo":
@@ -144,7 +154,7 @@ class StepInfo:
                 raise ValueError(f"StepInfo.{name}: shape {v.shape}, expected {lay[name][1]}")
             parts.append(v.reshape(-1))
         counts = jnp.stack([jnp.asarray(fields[n]).astype(jnp.int32).reshape(()) for n in INFO_COUNTS])
-        return cls(real=jnp.concatenate(parts), counts=counts, horizon=horizon)
+        return cls(real=jnp.concatenate(parts), counts=counts)
 
     def fields(self) -> dict[str, Array]:
         """Every field by name (:data:`INFO_FIELDS`)."""
