@@ -15,7 +15,17 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 # backend starts lazily, after it).
 TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
 _CALLER_XLA_FLAGS = "XLA_FLAGS" in os.environ
+
 os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
+
+
+def compiled_at_xla_defaults(fn, *args):
+    """``jax.jit(fn)`` compiled for ``args`` at XLA's default backend optimization level (as the
+    library runs), where the suite's -O0 misbehaves (docs/compile_cache.md: a NaN gradient, a
+    1-ulp difference between two programs)."""
+    import jax
+
+    return jax.jit(fn).lower(*args).compile(compiler_options={"xla_backend_optimization_level": 2})
 
 
 def selects_slow_tests(markexpr: str) -> bool:

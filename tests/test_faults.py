@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import compiled_at_xla_defaults
 
 from covg_jax.model import camera
 from covg_jax import cli
@@ -57,7 +58,7 @@ def _at_xla_defaults(f, *args):
     different programs (with and without the faults path) agree bit for bit there; at the suite's
     -O0 (tests/conftest.py) XLA:CPU may round one multiply-add of one program differently (1 ulp
     of ``final_corridor_m``, seen after the packed StepInfo changed the program's layout)."""
-    return jax.jit(f).lower(*args).compile(compiler_options={"xla_backend_optimization_level": 2})(*args)
+    return compiled_at_xla_defaults(f, *args)(*args)
 
 
 def _zero_faults_rollout_is_bit_identical(method):

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import clarabel
 import pytest
+from conftest import compiled_at_xla_defaults
 import scipy.linalg
 import scipy.sparse as sp
 
@@ -130,8 +131,7 @@ def test_gradient_through_qp_matches_finite_differences():
     # at the suite's -O0 (tests/conftest.py) XLA:CPU gives NaN for the observation's gradient of
     # this program (finite and equal to an op-by-op evaluation at -O2, which the library and the
     # slow tier's training run with)
-    value_and_grad = jax.jit(jax.value_and_grad(first_input, argnums=(0, 1, 2, 3))).lower(*a0).compile(
-        compiler_options={"xla_backend_optimization_level": 2})
+    value_and_grad = compiled_at_xla_defaults(jax.value_and_grad(first_input, argnums=(0, 1, 2, 3)), *a0)
     _, g = value_and_grad(*a0)
     assert float(jnp.linalg.norm(g[2])) > 0 and float(jnp.linalg.norm(g[3])) > 0  # the observation moves the plan
     f = lambda *a: value_and_grad(*a)[0]  # noqa: E731
