@@ -466,6 +466,8 @@ class GuidanceConfig:
     unseen_free: float = _f(0.5, ge=0.0)  # m credited to headings outside the lidar's field of view
     w_unseen: float = _f(10.0, ge=0.0)  # m of cost for a heading outside the lidar's field of view (unknown space)
     w_block: float = _f(5.0, ge=0.0)  # m of cost when the way from a candidate's end point to the goal is blocked
+    w_impassable: float = _f(10.0, ge=0.0)  # m of cost when the way to or from a candidate's end point passes a gap narrower than 2 (r_f + pass_margin) (D13)
+    pass_margin: float = _f(0.05)  # m per side: a gap counts as passable when wider than 2 (r_f + pass_margin) (D13)
     w_turn: float = _f(0.5, ge=0.0)  # m per rad away from the previous choice (hysteresis)
     w_fov: float = _f(5.0, ge=0.0)  # m per rad of target bearing beyond the pan reach
     w_short: float = _f(10.0, ge=0.0)  # m of cost for a candidate freer than min_free

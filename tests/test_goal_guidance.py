@@ -1,6 +1,8 @@
 """The default CoVG-MPC's goal estimate (goal.py), guidance (guidance.py) and closed-loop behaviour:
 convergence from all around an obstacle-free goal, leaving a wall it stopped at."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -344,3 +346,83 @@ def test_segment_blocked_matches_a_per_segment_reference():
         t = np.clip((pts[hit] - a[k]) @ ab / (ab @ ab), 0.0, 1.0)
         dmin = np.min(np.linalg.norm(pts[hit] - (a[k] + t[:, None] * ab), axis=1))
         assert got[k] == pytest.approx(np.clip((rho - dmin) / rho, 0.0, 1.0), abs=1e-9)
+
+
+def _pinch_reference(pts, hit, a, b):
+    """segment_pinch for one segment, point by point: the nearest point on each side of the
+    segment's interior (by lateral distance), and the distance between those two."""
+    ab = b - a
+    L = np.linalg.norm(ab)
+    u = ab / L
+    best = {1: (np.inf, None), -1: (np.inf, None)}
+    for q, h in zip(pts, hit):
+        r = q - a
+        t, lat = r @ u, u[0] * r[1] - u[1] * r[0]
+        if not h or not (0.0 < t < L) or lat == 0.0:
+            continue
+        side = 1 if lat > 0 else -1
+        if abs(lat) < best[side][0]:
+            best[side] = (abs(lat), q)
+    if best[1][1] is None or best[-1][1] is None:
+        return np.inf
+    return float(np.linalg.norm(best[1][1] - best[-1][1]))
+
+
+def test_segment_pinch_matches_a_per_segment_reference():
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(60, 2)) * 2.0
+    hit = rng.uniform(size=60) < 0.7
+    a = rng.normal(size=(12, 2))
+    b = np.array([3.0, 1.0])
+    got = np.asarray(guidance.segment_pinch(jnp.asarray(pts), jnp.asarray(hit), jnp.asarray(a), jnp.asarray(b)))
+    for k in range(len(a)):
+        want = _pinch_reference(pts, hit, a[k], b)
+        if np.isinf(want):
+            assert np.isinf(got[k])
+        else:
+            assert got[k] == pytest.approx(want, abs=1e-9)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.3, 1.6), st.floats(-0.45, 0.45), st.floats(-0.6, 0.6))
+def test_segment_pinch_is_the_gap_width_and_one_sided_points_make_no_gap(width, offset, angle):
+    """Two point walls, a gap of ``width`` between them, crossed anywhere inside it: the pinch is
+    the gap's width (to the sampling of the walls); with one wall only, there is no gap (inf)."""
+    y = np.linspace(0.0, 2.0, 81)
+    c, s = np.cos(angle), np.sin(angle)
+    top = np.stack([np.full_like(y, 2.0), 0.5 * width + y], -1)  # wall faces at x = 2
+    bot = np.stack([np.full_like(y, 2.0), -0.5 * width - y], -1)
+    R = np.array([[c, -s], [s, c]])
+    pts = np.concatenate([top, bot]) @ R.T
+    hit = np.ones(len(pts), bool)
+    frac = offset / max(width, 1e-9)  # crossing point within the gap
+    cross = R @ np.array([2.0, np.clip(frac, -0.45, 0.45) * width])
+    a = cross - R @ np.array([1.5, 0.0])
+    b = cross + R @ np.array([1.5, 0.0])
+    got = float(guidance.segment_pinch(jnp.asarray(pts), jnp.asarray(hit), jnp.asarray(a[None]), jnp.asarray(b))[0])
+    assert got == pytest.approx(width, abs=0.03)
+    one = float(guidance.segment_pinch(jnp.asarray(top @ R.T), jnp.ones(len(top), bool), jnp.asarray(a[None]), jnp.asarray(b))[0])
+    assert np.isinf(one)
+
+
+def test_guidance_goes_round_a_gap_narrower_than_the_base_not_into_it():
+    """D13: two walls in front of the base, the goal beyond the 0.8 m gap between them (the base's
+    safety disc needs 2 r_f = 0.9 m), open round the ends: with w_impassable the guidance goes
+    round; with it off (before D13) the gap's heading, a little blocked, was the cheaper."""
+    y = np.linspace(0.0, 1.2, 49)
+    top = np.stack([np.full_like(y, 1.5), 0.4 + y], -1)
+    bot = np.stack([np.full_like(y, 1.5), -0.4 - y], -1)
+    pts = jnp.asarray(np.concatenate([top, bot]))
+    hit = jnp.ones(len(pts), bool)
+    pose = jnp.asarray([0.0, 0.0, 0.0])
+    g = jnp.asarray([4.0, 0.0])
+    gc = CFG.controller.guidance
+    args = (jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(False), 0.45, np.pi / 2, 0.8, 2.6)
+    on = guidance.guide(dataclasses.replace(gc, w_impassable=10.0), pose, g, pts, hit, *args)
+    off = guidance.guide(dataclasses.replace(gc, w_impassable=0.0), pose, g, pts, hit, *args)
+    assert abs(float(off.theta_ref)) < 0.15  # into the gap
+    assert abs(float(on.theta_ref)) > 0.5  # round a wall's end
+    # a gap wider than 2 (r_f + pass_margin) = 1.0 m is a way: the same walls 1.2 m apart
+    wide = jnp.asarray(np.concatenate([top + [0.0, 0.2], bot - [0.0, 0.2]]))
+    w = guidance.guide(dataclasses.replace(gc, w_impassable=10.0), pose, g, wide, hit, *args)
+    assert abs(float(w.theta_ref)) < 0.15

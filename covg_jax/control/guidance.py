@@ -16,6 +16,10 @@ world headings beta_k (the full circle), with u_k its unit vector:
 
       J_k = |O_k - p| + |g - O_k| + w_block b_k (b_k in [0, 1]: how deep the segment O_k -> g
             passes into the rho-disc of a scan point, 0 clear)
+            + w_impassable max([p -> O_k pinched], [O_k -> g pinched] (1 - b_k)), pinched: the
+              way passes between two scan points, one on each side, closer together than
+              2 (r_f + pass_margin) (D13: a gap the base's safety disc cannot
+              pass is no way at all; a single obstacle beside the way is not a gap)
             + w_turn |wrap(beta_k - beta_prev)| + w_fov max(0, |wrap(theta_t - beta_k)| - pan_reach)
             + w_short [d_k < min_free] + w_unseen [beta_k outside the lidar's view],
 
@@ -78,10 +82,8 @@ def free_distances(points_w: Array, hit: Array, p: Array, dirs: Array, rho: floa
     return jnp.clip(jnp.min(d, axis=0), 0.0, cap)
 
 
-def segment_blocked(points_w: Array, hit: Array, a: Array, b: Array, rho: float) -> Array:
-    """(K,) in [0, 1]: how deep the segment a_k -> b (a (K, 2), b (2,)) passes into the rho-disc of
-    the nearest hit point: 0 clear, 1 through a point (graded, so that among blocked ways the least
-    blocked one is preferred)."""
+def segment_distance(points_w: Array, hit: Array, a: Array, b: Array) -> Array:
+    """(K,): the distance from the segment a_k -> b (a (K, 2), b (2,)) to the nearest hit point."""
     # coordinates split into (B, K) arrays (a trailing axis of size 2 vectorises badly on CPU: 3x
     # slower); the same arithmetic as with 2-vectors
     abx, aby = b[0] - a[:, 0], b[1] - a[:, 1]  # (K,)
@@ -92,8 +94,40 @@ def segment_blocked(points_w: Array, hit: Array, a: Array, b: Array, rho: float)
     dx = px - (ax + tt * abx[None])
     dy = py - (ay + tt * aby[None])
     dist2 = dx * dx + dy * dy
-    dmin = jnp.sqrt(jnp.min(jnp.where(hit[:, None], dist2, jnp.inf), axis=0) + 1e-12)
-    return jnp.clip((rho - dmin) / rho, 0.0, 1.0)
+    return jnp.sqrt(jnp.min(jnp.where(hit[:, None], dist2, jnp.inf), axis=0) + 1e-12)
+
+
+def segment_pinch(points_w: Array, hit: Array, a: Array, b: Array) -> Array:
+    """(K,): the width of the narrowest gap the segment a_k -> b_k (a (K, 2), b (K, 2) or one end
+    (2,) for all) passes through:
+    the distance between the hit point nearest to it on its left and the one nearest on its right,
+    among the points beside its interior (inf where one side has none: a single obstacle beside
+    the way is gone round, not a gap; D13)."""
+    b = jnp.broadcast_to(b, a.shape)
+    ux, uy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]  # (K,)
+    L = jnp.sqrt(ux * ux + uy * uy + 1e-12)
+    ux, uy = ux / L, uy / L
+    rx = points_w[:, 0:1] - a[None, :, 0]  # (B, K)
+    ry = points_w[:, 1:2] - a[None, :, 1]
+    t = rx * ux[None] + ry * uy[None]  # along
+    lat = ux[None] * ry - uy[None] * rx  # left of the way > 0
+    beside = hit[:, None] & (t > 0) & (t < L[None])
+    left = jnp.where(beside & (lat > 0), lat, jnp.inf)
+    right = jnp.where(beside & (lat < 0), -lat, jnp.inf)
+    iL, iR = jnp.argmin(left, axis=0), jnp.argmin(right, axis=0)  # (K,)
+    dL, dR = jnp.min(left, axis=0), jnp.min(right, axis=0)
+    tL = jnp.take_along_axis(t, iL[None], axis=0)[0]
+    tR = jnp.take_along_axis(t, iR[None], axis=0)[0]
+    both = jnp.isfinite(dL) & jnp.isfinite(dR)
+    dl, dr = jnp.where(both, dL, 0.0), jnp.where(both, dR, 0.0)
+    return jnp.where(both, jnp.sqrt((dl + dr) ** 2 + (tL - tR) ** 2), jnp.inf)
+
+
+def segment_blocked(points_w: Array, hit: Array, a: Array, b: Array, rho: float) -> Array:
+    """(K,) in [0, 1]: how deep the segment a_k -> b (a (K, 2), b (2,)) passes into the rho-disc of
+    the nearest hit point: 0 clear, 1 through a point (graded, so that among blocked ways the least
+    blocked one is preferred)."""
+    return jnp.clip((rho - segment_distance(points_w, hit, a, b)) / rho, 0.0, 1.0)
 
 
 def admissible_goal(points_w: Array, hit: Array, g: Array, rho: float, iterations: int = 3) -> Array:
@@ -151,10 +185,22 @@ def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Arra
     dg = safe_norm(to_g)
     travel = jnp.minimum(d, dg)
     O = p[None] + travel[:, None] * dirs
-    blocked = segment_blocked(pts, hit, O, g, rho)
+    dseg = segment_distance(pts, hit, O, g)
+    blocked = jnp.clip((rho - dseg) / rho, 0.0, 1.0)
+    # D13: a way through a gap narrower than the base's safety disc (2 r_f, plus pass_margin on
+    # each side) is impassable, not merely a little blocked
+    # on either leg: from the base to the end point (the free distance's disc may pass a gap by a
+    # centimetre the QP's corridor does not) and from the end point to the goal
+    legs = segment_pinch(pts, hit, jnp.concatenate([jnp.broadcast_to(p, O.shape), O]),
+                         jnp.concatenate([O, jnp.broadcast_to(g, O.shape)]))
+    # a way to the goal that runs into an obstacle (b = 1) is blocked, not a gap: it pays w_block
+    # alone (a crossing of a wall has scan points on both sides of it, a pinch of a few mm)
+    width = 2.0 * (safety_radius + cfg.pass_margin)
+    impassable = jnp.maximum((legs[:Kc] < width).astype(dtype), (legs[Kc:] < width) * (1.0 - blocked))
     anchor = jnp.where(have_prev, prev_choice, bearing_of(to_g, th))
     J = (travel + safe_norm(g[None] - O)
          + cfg.w_block * blocked
+         + cfg.w_impassable * impassable
          + cfg.w_turn * jnp.abs(wrap(beta - anchor))
          + cfg.w_fov * jnp.maximum(jnp.abs(wrap(theta_target - beta)) - pan_max, 0.0)
          + cfg.w_short * (d < cfg.min_free)
