@@ -151,6 +151,23 @@ def _active_len(traj) -> int:
     return int(np.sum(np.asarray(traj.active))) + 1
 
 
+
+def histogram(ax, values, bins: int = 30, empty: str = "no finite values", **kwargs) -> None:
+    """``ax.hist`` of the finite values, in float64 and with one bin where they (nearly) coincide:
+    the scenes of a fixed scene, e.g. the hardware passage, share a clearance to float32 round-off,
+    and numpy refuses 30 bins over a range of 1e-7 ("Too many bins for data range")."""
+    x = np.asarray(values, np.float64).ravel()
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        ax.text(0.5, 0.5, empty, ha="center", va="center", transform=ax.transAxes)
+        return
+    lo, hi = float(x.min()), float(x.max())
+    if hi - lo <= 1e-6 * max(1.0, abs(hi)):
+        w = 1e-3 * max(1.0, abs(hi))
+        ax.hist(x, bins=1, range=(lo - w, hi + w), **kwargs)
+    else:
+        ax.hist(x, bins=bins, **kwargs)
+
 def sweep_figures(cfg: Config, scenes: Scene, trajs, metrics, out_dir: str | Path, shared_obstacles: bool = False) -> list[Path]:
     """trajectories.png (top-down), error_bands.png (RMS error vs time), histograms.png."""
     out_dir = Path(out_dir)
@@ -202,15 +219,16 @@ def sweep_figures(cfg: Config, scenes: Scene, trajs, metrics, out_dir: str | Pat
     paths.append(save(fig, out_dir / "error_bands.png", 100))
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
-    clr = np.asarray(metrics.min_clearance_m)[valid]
-    a1.hist(clr[np.isfinite(clr)], bins=30, color="tab:blue", alpha=0.8)
+    clr = np.asarray(metrics.min_clearance_m, np.float64)[valid]
+    # lidar.FAR (1e6 m) is the clearance of a scene without obstacles
+    histogram(a1, clr[clr < 0.5 * lidar.FAR], color="tab:blue", alpha=0.8, empty="no obstacle in these scenes")
     a1.axvline(0.0, color="tab:red", lw=1)
     a1.axvline(cfg.robot.safety_buffer, color="tab:orange", ls="--", lw=1, label="safety buffer")
     a1.set_xlabel("minimum clearance (m)")
     a1.set_ylabel("scenes")
     a1.legend(fontsize=8)
     r = np.asarray(metrics.rmse_px)[valid]
-    a2.hist(r[np.isfinite(r)], bins=30, color="tab:purple", alpha=0.8)
+    histogram(a2, r, color="tab:purple", alpha=0.8)
     a2.set_xlabel("visual RMSE (px)")
     paths.append(save(fig, out_dir / "histograms.png", 100))
     return paths
