@@ -2,13 +2,16 @@
 share of it (paper A: the loop budget is 20 ms at 50 Hz; our goal is a median <= 1 ms).
 
     python experiments/bench_step.py [--config paper_sim] [--repeats 300] [--backend ipm]
-                                     [--methods covg_mpc,covg_mpc_paper]
+                                     [--methods covg_mpc,covg_mpc_paper] [--set KEY=VALUE]
+                                     [--variant no_pinch:controller.guidance.w_impassable=0]
 
 Every method and dtype of a horizon runs in the same process, timed interleaved (blocks of 10
 calls of each in turn, ``benchtime.time_interleaved``), so the default controller and paper A's
 method as printed see the same noise of a shared machine and their ratio is a paired figure.
 Prints a table, then as its last line one JSON object with the figures (keys of methods after
-the first carry its name).
+the first carry its name). ``--set`` overrides the config of every method; ``--variant
+LABEL:KEY=VALUE[;KEY=VALUE]`` (repeatable) adds a row: the first method with those overrides, timed
+interleaved with the others (the cost of one option, paired).
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ jax.config.update("jax_enable_x64", True)
 from covg_jax.control import controller as ctl, controllers
 from covg_jax.solvers import qp
 from covg_jax.sim import episode as sim  # noqa: E402
-from covg_jax.config import replace, resolve_config  # noqa: E402
+from covg_jax.config import ConfigError, parse_sets, replace, resolve_config  # noqa: E402
 from covg_jax.model.scene import scene_from_config  # noqa: E402
 from covg_jax.bundle import deployed_step, initial_carry  # noqa: E402
 
@@ -81,15 +84,37 @@ def main():
     ap.add_argument("--horizons", default=None, metavar="3,5,10",
                     help="comma-separated prediction horizons, each reported beside the others (JSON keys end in _H<h>; "
                          "default: the config's horizon only, keys without suffix)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override of every method (repeatable), e.g. --set controller.guidance.w_impassable=0")
+    ap.add_argument("--variant", action="append", default=[], metavar="LABEL:KEY=VALUE[;KEY=VALUE]",
+                    help="an extra row: the first method with these overrides, timed beside the others (repeatable)")
     from covg_jax import cache
 
     cache.add_arguments(ap)
     args = ap.parse_args()
     cache.enable_from_args(args)  # the persistent compilation cache (docs/compile_cache.md)
     base = resolve_config(args.config)
-    if args.backend:
-        base = replace(base, **{"controller.qp.backend": args.backend})
-    methods = [m for m in args.methods.split(",") if m]
+    try:
+        if args.backend:
+            base = replace(base, **{"controller.qp.backend": args.backend})
+        if args.set:
+            base = replace(base, **parse_sets(args.set))
+        methods = [m for m in args.methods.split(",") if m]
+        variants = {}
+        for v in args.variant:
+            label, sep, sets = v.partition(":")
+            if not sep or not label or label in methods or label in variants:
+                ap.error(f"--variant {v!r}: expected a new LABEL:KEY=VALUE[;KEY=VALUE]")
+            variants[label] = parse_sets([kv for kv in sets.split(";") if kv])
+            replace(base, **variants[label])  # refused here with the key and value, before any timing
+    except ConfigError as exc:
+        ap.error(str(exc))
+    names = methods + list(variants)
+
+    def configured(cfg, name):
+        if name in variants:
+            return replace(controllers.configure(cfg, methods[0]), **variants[name])
+        return controllers.configure(cfg, name)
     horizons = [int(h) for h in args.horizons.split(",") if h] if args.horizons else [None]
     out = {}
     print(f"config {args.config}, horizon {'/'.join(str(h) for h in horizons) if args.horizons else base.controller.horizon}, "
@@ -100,8 +125,8 @@ def main():
         hbase = base if h is None else replace(base, **{"controller.horizon": h})
         hs = "" if h is None else f"_H{h}"
         dtypes = ("float64", "float32")
-        res = bench({(method, name): controllers.configure(hbase, method) for method in methods for name in dtypes}, args.repeats)
-        for i, method in enumerate(methods):
+        res = bench({(method, name): configured(hbase, method) for method in names for name in dtypes}, args.repeats)
+        for i, method in enumerate(names):
             suffix = ("" if i == 0 else f"_{method}") + hs
             for name in dtypes:
                 r = res[(method, name)]
@@ -119,9 +144,9 @@ def main():
                 })
             if i > 0:
                 for name in ("float64", "float32"):
-                    out[f"ratio_step_{methods[0]}_vs_{method}_{name}{hs}"] = round(
+                    out[f"ratio_step_{names[0]}_vs_{method}_{name}{hs}"] = round(
                         out[f"median_step_ms_{name}{hs}"] / out[f"median_step_ms_{name}{suffix}"], 3)
-                    out[f"ratio_deployed_step_{methods[0]}_vs_{method}_{name}{hs}"] = round(
+                    out[f"ratio_deployed_step_{names[0]}_vs_{method}_{name}{hs}"] = round(
                         out[f"median_deployed_step_ms_{name}{hs}"] / out[f"median_deployed_step_ms_{name}{suffix}"], 3)
         out[f"ratio_step_vs_20ms_budget_float64{hs}"] = round(20.0 / out[f"median_step_ms_float64{hs}"], 2)
     print(json.dumps(out))

@@ -191,12 +191,15 @@ def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Arra
     # each side) is impassable, not merely a little blocked
     # on either leg: from the base to the end point (the free distance's disc may pass a gap by a
     # centimetre the QP's corridor does not) and from the end point to the goal
-    legs = segment_pinch(pts, hit, jnp.concatenate([jnp.broadcast_to(p, O.shape), O]),
-                         jnp.concatenate([O, jnp.broadcast_to(g, O.shape)]))
     # a way to the goal that runs into an obstacle (b = 1) is blocked, not a gap: it pays w_block
     # alone (a crossing of a wall has scan points on both sides of it, a pinch of a few mm)
-    width = 2.0 * (safety_radius + cfg.pass_margin)
-    impassable = jnp.maximum((legs[:Kc] < width).astype(dtype), (legs[Kc:] < width) * (1.0 - blocked))
+    if cfg.w_impassable > 0:  # static: w_impassable = 0 is the program before D13
+        legs = segment_pinch(pts, hit, jnp.concatenate([jnp.broadcast_to(p, O.shape), O]),
+                             jnp.concatenate([O, jnp.broadcast_to(g, O.shape)]))
+        width = 2.0 * (safety_radius + cfg.pass_margin)
+        impassable = jnp.maximum((legs[:Kc] < width).astype(dtype), (legs[Kc:] < width) * (1.0 - blocked))
+    else:
+        impassable = jnp.zeros_like(blocked)
     anchor = jnp.where(have_prev, prev_choice, bearing_of(to_g, th))
     J = (travel + safe_norm(g[None] - O)
          + cfg.w_block * blocked
