@@ -104,3 +104,9 @@ def test_bound_report_and_cli(capsys):
     args = p.parse_args(["iss-bound", "/nonexistent.yaml"])
     with pytest.raises(ConfigError, match="no such file"):
         args.func(args)
+    # --set: an unknown key, a non-number and an out-of-range value are refused with the key
+    for kv, match in (("bound.cf_samplez=64", "bound.cf_samplez"), ("bound.cf_samples=abc", "bound.cf_samples"),
+                      ("bound.cf_samples=3", "bound.cf_samples")):
+        args = p.parse_args(["iss-bound", "--set", kv])
+        with pytest.raises(ConfigError, match=match):
+            args.func(args)

@@ -1,7 +1,8 @@
 """Paper B entry points for the ``covg`` command.
 
     covg iss-bound CONFIG [--json]      the bound of eq. B17 with every intermediate (Lemmas 1-4,
-                                        Assumptions 3-4, printed/implied/formula/numerical C_f)
+                                        Assumptions 3-4, printed/implied/formula/numerical C_f);
+                                        --set KEY=VALUE (repeatable) overrides a config value
     covg reproduce paper-b [--out DIR]  Section IV of paper B and our Monte Carlo (`reproduce`)
 
 Wire into covg_jax/cli.py with ``nmpc_cli.register(sub)`` and ``nmpc_cli.reproduce(out)``.
@@ -11,7 +12,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from covg_jax.nmpc.config import load_paper_b
+from covg_jax.config import add_set_argument, parse_sets
+from covg_jax.nmpc.config import load_paper_b, replace
 
 
 def _cmd_iss_bound(args) -> int:
@@ -21,6 +23,9 @@ def _cmd_iss_bound(args) -> int:
     from covg_jax.nmpc import iss
 
     cfg = load_paper_b(args.config)
+    over = parse_sets(args.set)
+    if over:
+        cfg = replace(cfg, **over)  # a ConfigError names the key and the value
     rep = iss.bound_report(cfg, numerical=True, vertex=True)
     if args.json:
         print(json.dumps(rep, indent=2))
@@ -34,6 +39,7 @@ def register(subparsers) -> None:
     b = subparsers.add_parser("iss-bound", help="paper B: disturbance bound of eq. B17 with every intermediate")
     b.add_argument("config", nargs="?", default="paper_b", help="YAML path or 'paper_b' (configs/paper_b.yaml)")
     b.add_argument("--json", action="store_true", help="print the full report as JSON")
+    add_set_argument(b, "a paper B config value", "; e.g. --set bound.cf_samples=64")
     b.set_defaults(func=_cmd_iss_bound)
 
 
