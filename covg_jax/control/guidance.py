@@ -114,13 +114,16 @@ def segment_pinch(points_w: Array, hit: Array, a: Array, b: Array) -> Array:
     beside = hit[:, None] & (t > 0) & (t < L[None])
     left = jnp.where(beside & (lat > 0), lat, jnp.inf)
     right = jnp.where(beside & (lat < 0), -lat, jnp.inf)
-    iL, iR = jnp.argmin(left, axis=0), jnp.argmin(right, axis=0)  # (K,)
-    dL, dR = jnp.min(left, axis=0), jnp.min(right, axis=0)
-    tL = jnp.take_along_axis(t, iL[None], axis=0)[0]
-    tR = jnp.take_along_axis(t, iR[None], axis=0)[0]
+    dL, dR = jnp.min(left, axis=0), jnp.min(right, axis=0)  # (K,)
+    # the along-track position of each nearest point by a masked min, not argmin + gather (XLA:CPU's
+    # variadic argmin reduce and the gather made the pinch 1.5-2x slower); among points equally
+    # near on one side, the one nearest the segment's start
+    tL = jnp.min(jnp.where(left == dL[None], t, jnp.inf), axis=0)
+    tR = jnp.min(jnp.where(right == dR[None], t, jnp.inf), axis=0)
     both = jnp.isfinite(dL) & jnp.isfinite(dR)
     dl, dr = jnp.where(both, dL, 0.0), jnp.where(both, dR, 0.0)
-    return jnp.where(both, jnp.sqrt((dl + dr) ** 2 + (tL - tR) ** 2), jnp.inf)
+    dt = jnp.where(both, tL - tR, 0.0)
+    return jnp.where(both, jnp.sqrt((dl + dr) ** 2 + dt * dt), jnp.inf)
 
 
 def segment_blocked(points_w: Array, hit: Array, a: Array, b: Array, rho: float) -> Array:
