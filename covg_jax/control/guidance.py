@@ -82,8 +82,10 @@ def free_distances(points_w: Array, hit: Array, p: Array, dirs: Array, rho: floa
     return jnp.clip(jnp.min(d, axis=0), 0.0, cap)
 
 
-def segment_distance(points_w: Array, hit: Array, a: Array, b: Array) -> Array:
-    """(K,): the distance from the segment a_k -> b (a (K, 2), b (2,)) to the nearest hit point."""
+def segment_blocked(points_w: Array, hit: Array, a: Array, b: Array, rho: float) -> Array:
+    """(K,) in [0, 1]: how deep the segment a_k -> b (a (K, 2), b (2,)) passes into the rho-disc of
+    the nearest hit point: 0 clear, 1 through a point (graded, so that among blocked ways the least
+    blocked one is preferred)."""
     # coordinates split into (B, K) arrays (a trailing axis of size 2 vectorises badly on CPU: 3x
     # slower); the same arithmetic as with 2-vectors
     abx, aby = b[0] - a[:, 0], b[1] - a[:, 1]  # (K,)
@@ -94,7 +96,8 @@ def segment_distance(points_w: Array, hit: Array, a: Array, b: Array) -> Array:
     dx = px - (ax + tt * abx[None])
     dy = py - (ay + tt * aby[None])
     dist2 = dx * dx + dy * dy
-    return jnp.sqrt(jnp.min(jnp.where(hit[:, None], dist2, jnp.inf), axis=0) + 1e-12)
+    dmin = jnp.sqrt(jnp.min(jnp.where(hit[:, None], dist2, jnp.inf), axis=0) + 1e-12)
+    return jnp.clip((rho - dmin) / rho, 0.0, 1.0)
 
 
 def segment_pinch(points_w: Array, hit: Array, a: Array, b: Array) -> Array:
@@ -124,13 +127,6 @@ def segment_pinch(points_w: Array, hit: Array, a: Array, b: Array) -> Array:
     dl, dr = jnp.where(both, dL, 0.0), jnp.where(both, dR, 0.0)
     dt = jnp.where(both, tL - tR, 0.0)
     return jnp.where(both, jnp.sqrt((dl + dr) ** 2 + dt * dt), jnp.inf)
-
-
-def segment_blocked(points_w: Array, hit: Array, a: Array, b: Array, rho: float) -> Array:
-    """(K,) in [0, 1]: how deep the segment a_k -> b (a (K, 2), b (2,)) passes into the rho-disc of
-    the nearest hit point: 0 clear, 1 through a point (graded, so that among blocked ways the least
-    blocked one is preferred)."""
-    return jnp.clip((rho - segment_distance(points_w, hit, a, b)) / rho, 0.0, 1.0)
 
 
 def admissible_goal(points_w: Array, hit: Array, g: Array, rho: float, iterations: int = 3) -> Array:
@@ -188,14 +184,12 @@ def guide(cfg: GuidanceConfig, pose: Array, g: Array, points_b: Array, hit: Arra
     dg = safe_norm(to_g)
     travel = jnp.minimum(d, dg)
     O = p[None] + travel[:, None] * dirs
-    dseg = segment_distance(pts, hit, O, g)
-    blocked = jnp.clip((rho - dseg) / rho, 0.0, 1.0)
+    blocked = segment_blocked(pts, hit, O, g, rho)
     # D13: a way through a gap narrower than the base's safety disc (2 r_f, plus pass_margin on
-    # each side) is impassable, not merely a little blocked
-    # on either leg: from the base to the end point (the free distance's disc may pass a gap by a
-    # centimetre the QP's corridor does not) and from the end point to the goal
-    # a way to the goal that runs into an obstacle (b = 1) is blocked, not a gap: it pays w_block
-    # alone (a crossing of a wall has scan points on both sides of it, a pinch of a few mm)
+    # each side) is impassable, not merely a little blocked, on either leg: base -> end point (the
+    # free distance's disc may pass a gap by a centimetre the QP's corridor does not) and end
+    # point -> goal. A way to the goal that runs into an obstacle (b = 1) is a crossing, not a
+    # gap (a wall has scan points on both sides of it, a pinch of a few mm): w_block alone.
     if cfg.w_impassable > 0:  # static: w_impassable = 0 is the program before D13
         legs = segment_pinch(pts, hit, jnp.concatenate([jnp.broadcast_to(p, O.shape), O]),
                              jnp.concatenate([O, jnp.broadcast_to(g, O.shape)]))

@@ -151,7 +151,6 @@ def _active_len(traj) -> int:
     return int(np.sum(np.asarray(traj.active))) + 1
 
 
-
 def histogram(ax, values, bins: int = 30, empty: str = "no finite values", **kwargs) -> None:
     """``ax.hist`` of the finite values, in float64 and with one bin where they (nearly) coincide:
     the scenes of a fixed scene, e.g. the hardware passage, share a clearance to float32 round-off,
@@ -167,6 +166,7 @@ def histogram(ax, values, bins: int = 30, empty: str = "no finite values", **kwa
         ax.hist(x, bins=1, range=(lo - w, hi + w), **kwargs)
     else:
         ax.hist(x, bins=bins, **kwargs)
+
 
 def sweep_figures(cfg: Config, scenes: Scene, trajs, metrics, out_dir: str | Path, shared_obstacles: bool = False) -> list[Path]:
     """trajectories.png (top-down), error_bands.png (RMS error vs time), histograms.png."""
