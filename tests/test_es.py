@@ -191,7 +191,7 @@ def test_a_gated_context_acts_only_where_its_feature_senses_something():
         context.gated({"goal_gain": 0.5}, base, "m_nosuch")
 
 
-@pytest.mark.parametrize("name", ["train_es", "train_es_constant", "train_es_affine", "train_es_motion", "train_es_motion_4096"])
+@pytest.mark.parametrize("name", ["train_es", "train_es_constant", "train_es_affine", "train_es_motion", "train_es_motion_4096", "train_es_clean_end"])
 def test_every_shipped_es_training_file_loads(name):
     from pathlib import Path
 
@@ -220,3 +220,41 @@ def test_set_reaches_the_es_section_strictly():
         train_cli.load_es_file(path, ["es.seeed=1"])
     with pytest.raises(ConfigError, match="es.what"):
         train_cli.load_es_file(path, ["es.what=everything"])
+
+
+def test_fixed_ends_hold_the_lag_end_neutral_while_the_clean_end_learns(tmp_path, monkeypatch):
+    """``fixed_ends: [m_motion]``: the goal gain's logit where m_motion = 0 stays at the start's
+    (neutral) value through a run (never perturbed, never updated) while the clean end moves;
+    the ES sees a fitness that would pull both ends, so only the mask keeps the held one."""
+    from types import SimpleNamespace
+
+    esc = build_dataclass(es.ESConfig, {"what": "affine", "schedules": ["goal_gain"], "features": ["m_motion"],
+                                        "fixed_ends": ["m_motion"], "generations": 6, "population": 4, "scenes": 2,
+                                        "lr": 0.3, "val_every": 100, "shaping": "centered"}, "es")
+    base = ctl.init_params(CFG, jnp.float32)
+    np.testing.assert_array_equal(es.learned_mask(esc, base), [1, 1, 1, 0])  # [o(c=1), a_r, a_s, o(m_motion=0)]
+    j, f = context.SCHEDULES.index("goal_gain"), context.FEATURES.index("m_motion")
+
+    def ends(p):
+        c = jnp.ones(len(context.FEATURES), jnp.float32)
+        return (float(context.outputs(p.context, c)[j]), float(context.outputs(p.context, c.at[f].set(0.0))[j]))
+
+    seen = []
+
+    def fake_rewards(esc_, b, p):
+        o1, o0 = ends(p)
+        seen.append(o0)
+        r = np.full(2, -(o1 - 1.0) ** 2 - (o0 - 2.0) ** 2)  # pulls o(1) to 1 and, were it free, o(0) to 2
+        return {"reward": r, "success": np.ones(2, bool), "scored": np.ones(2, bool), "spl": np.ones(2), "collision": np.zeros(2)}
+
+    dist = es.Distribution("random", CFG)
+    monkeypatch.setattr(es, "make_batch", lambda d, n, seed, steps=0, dtype=None: SimpleNamespace(dist=d, scored=np.ones(n, bool)))
+    monkeypatch.setattr(es, "episode_rewards", fake_rewards)
+    out = es.train_es([dist], esc, tmp_path / "run", base=base, progress=False)
+    o1, o0 = ends(out["params"])
+    assert o0 == 0.0 and set(seen) == {0.0}  # no member ever moved the held end
+    assert o1 > 0.3  # the clean end learned towards 1
+    with pytest.raises(ConfigError, match="es.fixed_ends"):
+        build_dataclass(es.ESConfig, {"what": "affine", "features": ["m_motion"], "fixed_ends": ["m_goal"]}, "es")
+    with pytest.raises(ConfigError, match="es.fixed_ends"):
+        build_dataclass(es.ESConfig, {"what": "constant", "fixed_ends": ["m_motion"]}, "es")

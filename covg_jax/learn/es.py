@@ -10,7 +10,8 @@ faults of ``covg robustness`` randomized by the training families (domain random
                                                                    part alone, D11, RBF weights 0;
                                                                    the bias entries then the logits
                                                                    at c = 1)
-    (``schedules`` / ``features`` restrict theta to some columns / rows; the rest stays neutral)
+    (``schedules`` / ``features`` restrict theta to some columns / rows; the rest stays neutral;
+     ``fixed_ends`` holds the ``ends`` entries of some features where the start puts them)
     P_risk = exp(a_r) I, P_safe = exp(a_s) I                      (SPD by construction, eq. 46)
     reward = w_success success + w_spl SPL + w_time success (1 - t_success / T) - w_collision collision
              - w_final_error success min(final error / 10 px, 1)
@@ -80,6 +81,11 @@ class ESConfig:
     affine_form: str = _f("ends", choices=("slope", "ends"))
     schedules: tuple[str, ...] = _f(context.SCHEDULES)  # the schedules theta moves (bias and block columns); the others stay neutral
     features: tuple[str, ...] = _f(context.FEATURES)  # what: affine: the features (rows of A) theta moves; the others' rows 0
+    # what: affine, affine_form: ends: features whose end (the logits with that feature at 0) stays
+    # where the start puts it (neutral: the default's schedule there) and is neither perturbed nor
+    # updated; theta then learns the clean end c = 1 alone, and a lagging plant (m_motion near 0)
+    # keeps the default's behaviour by construction
+    fixed_ends: tuple[str, ...] = _f(())
 
     def _check(self, path: str) -> None:
         bad = [x for x in self.schedules if x not in context.SCHEDULES]
@@ -90,6 +96,11 @@ class ESConfig:
         if bad or not self.features or len(set(self.features)) != len(self.features):
             raise ConfigError(f"{path}.features", list(self.features),
                               f"a non-empty list of distinct context features among {', '.join(context.FEATURES)}")
+        bad = [x for x in self.fixed_ends if x not in self.features]
+        if bad or len(set(self.fixed_ends)) != len(self.fixed_ends):
+            raise ConfigError(f"{path}.fixed_ends", list(self.fixed_ends), "distinct features among es.features")
+        if self.fixed_ends and not (self.what == "affine" and self.affine_form == "ends"):
+            raise ConfigError(f"{path}.fixed_ends", list(self.fixed_ends), "needs what: affine and affine_form: ends")
         if self.population % 2:
             raise ConfigError(f"{path}.population", self.population, "must be even (antithetic pairs)")
         if self.val_seed == self.seed:
@@ -131,6 +142,18 @@ def _rows(esc: ESConfig, params: ctl.ControllerParams) -> np.ndarray:
 
 def theta_size(esc: ESConfig, params: ctl.ControllerParams) -> int:
     return len(esc.schedules) * (1 + len(_rows(esc, params))) + N_CRITIC
+
+
+def learned_mask(esc: ESConfig, params: ctl.ControllerParams) -> np.ndarray:
+    """1 for the entries of theta the ES perturbs and updates, 0 for those it holds
+    (``fixed_ends``: the logits with a fixed feature at 0)."""
+    cols, rows = _columns(esc), _rows(esc, params)
+    mask = np.ones(theta_size(esc, params))
+    for r, f in enumerate(rows):
+        if context.FEATURES[f] in esc.fixed_ends:
+            start = len(cols) + N_CRITIC + r * len(cols)
+            mask[start:start + len(cols)] = 0.0
+    return mask
 
 
 def initial_theta(esc: ESConfig, params: ctl.ControllerParams) -> np.ndarray:
@@ -302,6 +325,7 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
         bar = tqdm(total=esc.generations, initial=g0, unit="gen", desc=f"ES ({esc.what})")
     t0 = time.perf_counter()
     half = esc.population // 2
+    mask = learned_mask(esc, base)
     done = 0
     try:
         for g in range(g0, esc.generations):
@@ -315,7 +339,7 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
             b = make_batch(dists[fi], esc.scenes, esc.seed + 1000 * g + fi, esc.steps)
             rng = np.random.default_rng([esc.seed, g])
             eps = rng.standard_normal((half, theta.size))
-            eps = np.concatenate([eps, -eps])
+            eps = np.concatenate([eps, -eps]) * mask  # held entries: no perturbation, so no gradient
             fit = np.zeros(esc.population)
             succ = np.zeros(esc.population)
             for i in range(esc.population):
@@ -324,7 +348,7 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
             if grad is None:  # skipped: theta and the optimizer state stay
                 state = _state(state["theta"], state["opt_state"], g + 1)
             else:
-                upd, opt_state = opt.update(jnp.asarray(grad, jnp.float32), state["opt_state"], state["theta"])
+                upd, opt_state = opt.update(jnp.asarray(grad * mask, jnp.float32), state["opt_state"], state["theta"])
                 state = _state(optax.apply_updates(state["theta"], upd), opt_state, g + 1)
             ck.save(g + 1, state)
             rec.update(family=dists[fi].name, scored_scenes=int(np.sum(b.scored)), skipped=grad is None,
