@@ -148,6 +148,7 @@ def test_es_resume_equals_uninterrupted_and_writes_curves(tmp_path):
     dists = [es.Distribution("random", cfg), es.Distribution("random2", cfg)]
     esc = es.ESConfig(what="constant", generations=2, population=2, scenes=2, val_scenes=2, val_every=1)
     full = es.train_es(dists, esc, tmp_path / "full", progress=False)
+    assert not full["interrupted"] and full["generations"] == 2
     part = es.train_es(dists, esc, tmp_path / "part", progress=False, stop_after=1)
     assert part["interrupted"] and part["generations"] == 1
     with pytest.raises(ConfigError, match="--resume"):
