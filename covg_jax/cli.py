@@ -225,7 +225,7 @@ def _cmd_reproduce(args) -> int:
         out = Path(args.out or "out/paper_a")
         summary = reproduce.reproduce_paper_a(
             out, scenes=args.scenes, hw_reps=args.hw_reps, random_full_rate=args.random_full, progress=not args.no_progress,
-            sim_steps=args.steps, hw_steps=args.steps, random_steps=args.steps,
+            sim_steps=args.steps, hw_steps=args.steps, random_steps=args.steps, trained=not args.untrained,
         )
         print((out / "report.md").read_text())
         print(json.dumps(summary["timings"]))
@@ -398,6 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--hw-reps", type=int, default=100, help="paper-a: repetitions of the hardware-style run")
     q.add_argument("--random-full", action="store_true", help="paper-a: randomized comparison at the full 20 Hz, H = 10 (hours)")
     q.add_argument("--steps", type=int, default=None, help="paper-a: override every episode length (smoke runs)")
+    q.add_argument("--untrained", action="store_true",
+                   help="paper-a: every method with the untrained defaults (default: the committed bundle where its config matches, as covg sweep)")
     q.add_argument("--quick", action="store_true", help="paper-b: a small smoke run")
     q.add_argument("--runs", type=int, default=None, help="paper-b: Monte-Carlo runs per disturbance level (default: the config's)")
     q.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -51,3 +51,24 @@ def test_hardware_smoke(tmp_path):
     res = reproduce.hardware(tmp_path, reps=2, steps=10)
     assert res["table"]["repetitions"] == 2
     assert (tmp_path / "table_hardware.md").exists()
+
+
+def test_paper_a_runs_the_committed_bundle_where_it_matches_and_the_defaults_elsewhere():
+    """As ``covg sweep`` does: the committed bundle for a config it was trained for (the 20 Hz
+    simulation part's CoVG-MPC), the untrained defaults for the 10 Hz randomized comparison, the
+    baselines, and everything with ``trained=False`` (``--untrained``)."""
+    import jax.numpy as jnp
+
+    from covg_jax import bundle
+    from covg_jax.config import replace
+    from covg_jax.control import controllers
+
+    sim_cfg = controllers.configure(resolve_config("paper_sim"), "covg_mpc")
+    if bundle.default_params(sim_cfg, jnp.float32) is None:
+        pytest.skip("no committed bundle matches paper_sim")
+    assert "trained bundle" in reproduce.method_params(sim_cfg, jnp.float32, True)[1]
+    assert reproduce.method_params(sim_cfg, jnp.float32, False)[1] == "untrained defaults"
+    rnd = replace(sim_cfg, **reproduce.RANDOM_OVERRIDES)
+    assert reproduce.method_params(rnd, jnp.float32, True)[1] == "untrained defaults"
+    ibvs = controllers.configure(resolve_config("paper_sim"), "ibvs")
+    assert reproduce.method_params(ibvs, jnp.float32, True)[1] == "untrained defaults"

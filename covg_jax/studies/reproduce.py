@@ -16,6 +16,11 @@ Three parts, each written as figures (PNG) and tables (Markdown + JSON) under ``
 Visual error (the paper prints ~2.0, ~0.3 and ~0.34 without a unit): we report the Euclidean norm
 of the 8-vector of feature errors in normalised image coordinates, ||(s - s*) / f||_2
 (``normalised_error``), beside the RMS pixel error.
+
+Parameters: the committed trained bundle where its config matches the method's (``trained=True``,
+the default, as ``covg sweep`` does: ``sweep.resolve_params``; today the 20 Hz, H = 10 CoVG-MPC
+configs, so the simulation part's CoVG-MPC row), the untrained defaults elsewhere and with
+``trained=False`` (``covg reproduce paper-a --untrained``).
 """
 
 from __future__ import annotations
@@ -29,7 +34,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from covg_jax.control import controller as ctl
 from covg_jax.control import controllers
 from covg_jax.sim import episode as sim, sweep
 from covg_jax.config import Config, replace, resolve_config
@@ -52,6 +56,12 @@ PAPER_SIM = {  # paper A section IV.A, Fig. 3b and text
 REASON_COLUMNS = ("lost", "stall_near_goal", "stall_blocked", "stall_open", "spin", "timeout")
 RANDOM_OVERRIDES = {"sim.dt": 0.1, "controller.horizon": 5, "sim.steps": 300}
 PAPER_HW = {"min_obstacle_distance_m": 0.51, "safety_threshold_m": 0.3, "rmse_px": 2.17, "fov_violation_rate": 0.0, "qp_failure_rate": 0.0}
+
+
+def method_params(cfg: Config, dtype, trained: bool):
+    """The parameters a method runs with: the committed bundle matching ``cfg`` if ``trained``
+    (the untrained defaults where none matches), else the untrained defaults; and their source."""
+    return sweep.resolve_params(cfg, None if trained else "untrained", dtype)
 
 
 # --------------------------------------------------------------------------------------------
@@ -126,7 +136,7 @@ def _time_to_region(cfg: Config, scene, traj) -> float:
     return float(t[hit[0]]) if len(hit) else float("inf")
 
 
-def simulation(out: Path, steps: int | None = None, methods=SIM_METHODS, dtype=jnp.float32) -> dict:
+def simulation(out: Path, steps: int | None = None, methods=SIM_METHODS, dtype=jnp.float32, trained: bool = True) -> dict:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -141,7 +151,8 @@ def simulation(out: Path, steps: int | None = None, methods=SIM_METHODS, dtype=j
     for name in methods:
         cfg = controllers.configure(base, name)
         scene = scene_from_config(cfg, dtype)
-        traj, m = sim.rollout(cfg, ctl.init_params(cfg, dtype), scene, jax.random.PRNGKey(0))
+        params, source = method_params(cfg, dtype, trained)
+        traj, m = sim.rollout(cfg, params, scene, jax.random.PRNGKey(0))
         n = int(m.steps) + 1
         S = np.asarray(traj.s)[:n]
         err_n = normalised_error(cfg, S, scene.s_star)
@@ -151,7 +162,7 @@ def simulation(out: Path, steps: int | None = None, methods=SIM_METHODS, dtype=j
             "min_clearance_m": float(m.min_clearance_m), "collision": bool(m.collision), "stall": bool(m.stall),
             "time_to_region_s": _time_to_region(cfg, scene, traj), "goal_distance_m": float(m.goal_distance_m),
             "qp_failures": int(m.qp_failures), "fov_violation_steps": int(m.fov_violation_steps),
-            "paper": PAPER_SIM.get(name, "not in the paper's Fig. 3"),
+            "paper": PAPER_SIM.get(name, "not in the paper's Fig. 3"), "params": source,
         }
         results[name] = res
         trajs[name] = (cfg, scene, traj, n, err_n)
@@ -206,7 +217,8 @@ def simulation(out: Path, steps: int | None = None, methods=SIM_METHODS, dtype=j
 # --------------------------------------------------------------------------------------------
 # 2. hardware-style run (Figs. 4-6)
 # --------------------------------------------------------------------------------------------
-def hardware(out: Path, reps: int = 100, steps: int | None = None, seed: int = 0, dtype=jnp.float32, progress=None) -> dict:
+def hardware(out: Path, reps: int = 100, steps: int | None = None, seed: int = 0, dtype=jnp.float32, progress=None,
+             trained: bool = True) -> dict:
     from covg_jax.sim import plots
 
     cfg = controllers.configure(resolve_config("hardware"), "covg_mpc")
@@ -214,7 +226,7 @@ def hardware(out: Path, reps: int = 100, steps: int | None = None, seed: int = 0
         cfg = replace(cfg, **{"sim.steps": steps})
     scenes = sweep.make_scenes(cfg, reps, seed, fixed=True, dtype=dtype)
     keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), 2), reps)
-    params = ctl.init_params(cfg, dtype)
+    params, source = method_params(cfg, dtype, trained)
     t0 = time.perf_counter()
     m = sim.run_batch(cfg, params, scenes, keys, mesh=sim.scene_mesh(), progress=progress)
     wall = time.perf_counter() - t0
@@ -236,7 +248,7 @@ def hardware(out: Path, reps: int = 100, steps: int | None = None, seed: int = 0
         "qp_failure_rate": fails / max(solves, 1), "qp_failures": fails, "qp_solves": solves,
         "collision_rate": float(np.mean(np.asarray(m.collision)[valid])),
         "final_goal_distance_m": mean_ci(np.asarray(m.goal_distance_m)[valid]),
-        "wall_s": wall, "paper": PAPER_HW,
+        "wall_s": wall, "paper": PAPER_HW, "params": source,
     }
     rows = [
         ["minimum obstacle distance, footprint (m)", f"{res['min_footprint_clearance_m'][0]:.2f} ± {res['min_footprint_clearance_m'][1]:.2f} (worst {res['min_footprint_clearance_worst_m']:.2f})", f"{PAPER_HW['min_obstacle_distance_m']} (threshold {PAPER_HW['safety_threshold_m']})"],
@@ -278,7 +290,7 @@ def _write_random_tables(out: Path, rows, results: dict, base, scenes: int, seed
 
 
 def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: int = 1, methods=ALL_METHODS,
-               dtype=jnp.float32, progress: bool = True, full_rate: bool = False) -> dict:
+               dtype=jnp.float32, progress: bool = True, full_rate: bool = False, trained: bool = True) -> dict:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -305,7 +317,7 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
             bar = tqdm(total=scenes * cfg.sim.steps, unit="scene-step", unit_scale=True, desc=f"random {name}")
         t0 = time.perf_counter()
         try:
-            m = sim.run_batch(cfg, ctl.init_params(cfg, dtype), sc, keys, mesh=sim.scene_mesh(),
+            m = sim.run_batch(cfg, method_params(cfg, dtype, trained)[0], sc, keys, mesh=sim.scene_mesh(),
                               progress=(lambda d, t, b=bar: b.update(d - b.n)) if bar is not None else None)
         finally:
             if bar is not None:
@@ -364,7 +376,7 @@ def randomized(out: Path, scenes: int = 1000, steps: int | None = None, seed: in
 
 def reproduce_paper_a(out: str | Path = "out/paper_a", scenes: int = 1000, hw_reps: int = 100, sim_steps: int | None = None,
                       hw_steps: int | None = None, random_steps: int | None = None, progress: bool = True,
-                      random_full_rate: bool = False, methods=ALL_METHODS, sim_methods=SIM_METHODS) -> dict:
+                      random_full_rate: bool = False, methods=ALL_METHODS, sim_methods=SIM_METHODS, trained: bool = True) -> dict:
     """All of paper A section IV into ``out`` (see the module docstring); returns the summary."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -372,13 +384,13 @@ def reproduce_paper_a(out: str | Path = "out/paper_a", scenes: int = 1000, hw_re
     timings = {}
     summary = {}
     t = time.perf_counter()
-    summary["simulation"] = simulation(out, sim_steps, methods=sim_methods)["table"]
+    summary["simulation"] = simulation(out, sim_steps, methods=sim_methods, trained=trained)["table"]
     timings["simulation_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    summary["hardware"] = hardware(out, hw_reps, hw_steps)["table"]
+    summary["hardware"] = hardware(out, hw_reps, hw_steps, trained=trained)["table"]
     timings["hardware_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    summary["randomized"] = randomized(out, scenes, random_steps, progress=progress, full_rate=random_full_rate, methods=methods)["table"]
+    summary["randomized"] = randomized(out, scenes, random_steps, progress=progress, full_rate=random_full_rate, methods=methods, trained=trained)["table"]
     timings["randomized_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
     summary["timings"] = timings
