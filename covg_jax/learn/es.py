@@ -147,12 +147,10 @@ def theta_size(esc: ESConfig, params: ctl.ControllerParams) -> int:
 def learned_mask(esc: ESConfig, params: ctl.ControllerParams) -> np.ndarray:
     """1 for the entries of theta the ES perturbs and updates, 0 for those it holds
     (``fixed_ends``: the logits with a fixed feature at 0)."""
-    cols, rows = _columns(esc), _rows(esc, params)
+    nb, rows = len(_columns(esc)), _rows(esc, params)
     mask = np.ones(theta_size(esc, params))
-    for r, f in enumerate(rows):
-        if context.FEATURES[f] in esc.fixed_ends:
-            start = len(cols) + N_CRITIC + r * len(cols)
-            mask[start:start + len(cols)] = 0.0
+    held = np.array([context.FEATURES[f] in esc.fixed_ends for f in rows], bool)
+    mask[nb + N_CRITIC:].reshape(len(rows), nb)[held] = 0.0  # the block's layout of params_of
     return mask
 
 
@@ -339,7 +337,7 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
             b = make_batch(dists[fi], esc.scenes, esc.seed + 1000 * g + fi, esc.steps)
             rng = np.random.default_rng([esc.seed, g])
             eps = rng.standard_normal((half, theta.size))
-            eps = np.concatenate([eps, -eps]) * mask  # held entries: no perturbation, so no gradient
+            eps = np.concatenate([eps, -eps]) * mask  # held entries: no perturbation, so a zero gradient and no update
             fit = np.zeros(esc.population)
             succ = np.zeros(esc.population)
             for i in range(esc.population):
@@ -348,7 +346,7 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
             if grad is None:  # skipped: theta and the optimizer state stay
                 state = _state(state["theta"], state["opt_state"], g + 1)
             else:
-                upd, opt_state = opt.update(jnp.asarray(grad * mask, jnp.float32), state["opt_state"], state["theta"])
+                upd, opt_state = opt.update(jnp.asarray(grad, jnp.float32), state["opt_state"], state["theta"])
                 state = _state(optax.apply_updates(state["theta"], upd), opt_state, g + 1)
             ck.save(g + 1, state)
             rec.update(family=dists[fi].name, scored_scenes=int(np.sum(b.scored)), skipped=grad is None,
