@@ -234,6 +234,9 @@ def test_fixed_ends_hold_the_lag_end_neutral_while_the_clean_end_learns(tmp_path
                                         "lr": 0.3, "val_every": 100, "shaping": "centered"}, "es")
     base = ctl.init_params(CFG, jnp.float32)
     np.testing.assert_array_equal(es.learned_mask(esc, base), [1, 1, 1, 0])  # [o(c=1), a_r, a_s, o(m_motion=0)]
+    for what in ("constant", "context", "affine"):  # nothing held without fixed_ends (context: rows are RBF centres)
+        plain = es.ESConfig(what=what)
+        np.testing.assert_array_equal(es.learned_mask(plain, base), np.ones(es.theta_size(plain, base)))
     j, f = context.SCHEDULES.index("goal_gain"), context.FEATURES.index("m_motion")
 
     def ends(p):

@@ -147,8 +147,10 @@ def theta_size(esc: ESConfig, params: ctl.ControllerParams) -> int:
 def learned_mask(esc: ESConfig, params: ctl.ControllerParams) -> np.ndarray:
     """1 for the entries of theta the ES perturbs and updates, 0 for those it holds
     (``fixed_ends``: the logits with a fixed feature at 0)."""
-    nb, rows = len(_columns(esc)), _rows(esc, params)
     mask = np.ones(theta_size(esc, params))
+    if not esc.fixed_ends:  # (what: context's rows are RBF centres, not features: none is held)
+        return mask
+    nb, rows = len(_columns(esc)), _rows(esc, params)
     held = np.array([context.FEATURES[f] in esc.fixed_ends for f in rows], bool)
     mask[nb + N_CRITIC:].reshape(len(rows), nb)[held] = 0.0  # the block's layout of params_of
     return mask
