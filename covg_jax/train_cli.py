@@ -120,14 +120,16 @@ def _cmd_train_es(args) -> int:
     from covg_jax import distributed as dist
     from covg_jax.config import ConfigError
 
-    if dist.process_count() > 1:
-        raise ConfigError("--num-processes", dist.process_count(), "the evolution strategy runs in one process for now (its members' "
-                          "episodes are sharded over that process's devices); run it without the distributed flags")
     esc, dists, raw = load_es_file(args.config, args.set)
     out = Path(args.out or f"out/train_{Path(args.config).stem}")
     t0 = time.perf_counter()
     summary = es.train_es(dists, esc, out, resume=args.resume, progress=not args.no_progress, stop_after=args.stop_after)
     params = summary.pop("params")
+    if not dist.is_writer():  # across processes: process 0 writes run.json, the bundle and the summary
+        import jax
+
+        print(f"process {jax.process_index()}: done (process 0 writes {out})")
+        return 0
     (out / "run.json").write_text(json.dumps({"config": raw, "families": [d.name for d in dists]}, indent=1, default=str) + "\n")
     summary["wall_s"] = time.perf_counter() - t0
     summary["peak_rss_mib"] = _peak_rss_mib()

@@ -149,3 +149,44 @@ def test_killing_one_process_stops_the_other_and_keeps_the_previous_outputs(tmp_
     assert len(err) == 1 and "lost process 1" in err[0], err
     assert (out / "per_scene.csv").read_text() == before  # the previous complete set
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+ES_FILE = """description: a tiny ES run for the two-process test
+families: [random]
+es: {what: constant, generations: 2, population: 2, scenes: 4, val_scenes: 2, val_every: 1, shaping: centered}
+"""
+
+
+# slow tier: three processes each compile the closed loop (~2-3 min on 2 cores)
+@pytest.mark.slow
+def test_two_process_es_equals_the_one_process_es(tmp_path):
+    """The evolution strategy across 2 processes (each member's episodes split over both, the
+    fitness gathered to both): the same theta as in one process to float32 round-off, the same
+    history rows; process 1 writes nothing but the shared checkpoints."""
+    import json
+
+    f = tmp_path / "es.yaml"
+    f.write_text(ES_FILE)
+    common = ["train", str(f), "--set", "sim.steps=20", "--no-progress"]
+    one = _covg(common + ["--out", str(tmp_path / "one")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, err = one.communicate(timeout=900)
+    assert one.returncode == 0, err[-2000:]
+    port = dist.free_port()
+    multi = common + ["--out", str(tmp_path / "two"), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                      "--distributed-timeout", "120"]
+    procs = [_covg(multi + ["--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path) for i in (1, 0)]
+    outs = [p.communicate(timeout=900) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    assert "process 1: done" in outs[0][0]
+    ta = json.loads((tmp_path / "one" / "theta.json").read_text())
+    tb = json.loads((tmp_path / "two" / "theta.json").read_text())
+    assert ta["generation"] == tb["generation"] == 2
+    np.testing.assert_allclose(tb["theta"], ta["theta"], rtol=1e-4, atol=1e-5)
+    ha = [json.loads(x) for x in (tmp_path / "one" / "history.jsonl").read_text().splitlines()]
+    hb = [json.loads(x) for x in (tmp_path / "two" / "history.jsonl").read_text().splitlines()]
+    assert [h["generation"] for h in ha] == [h["generation"] for h in hb] == [0, 1, 2]
+    for a, b in zip(ha, hb):
+        for k in ("fitness_mean", "val_success", "val_reward"):
+            if k in a:
+                np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-5, err_msg=k)
+    assert (tmp_path / "two" / "bundle" / "manifest.json").exists()

@@ -26,7 +26,11 @@ parameters are traced data). Scenes of generation g come from seed ``seed + 1000
 ``generations x scenes`` distinct scenes over a run. Every ``val_every`` generations the mean
 theta and the untrained start are scored on fixed held-out validation scenes of every family.
 Checkpoints (orbax, ``learn/checkpoint.py``) after every generation: ``resume`` continues bit for
-bit.
+bit. Across processes (``covg_jax.distributed`` joined first, docs/scaling.md) every process builds
+the same scenes and perturbations, each member's episodes are split over every process's devices
+(``sim.run_batch`` on the global scene mesh, the metrics gathered to every process), so every
+process computes the same fitness and update and they stay in lockstep; process 0 writes the
+history, the curves and ``theta.json``.
 """
 
 from __future__ import annotations
@@ -297,6 +301,7 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
              resume: bool = False, progress: bool = True, stop_after: int | None = None) -> dict:
     """Run (or resume) an ES training; write ``out/es/ckpt``, ``out/history.jsonl``,
     ``out/curves.csv``; return a summary with the final ``params`` (the mean theta)."""
+    from covg_jax import distributed as dist
     from covg_jax.learn.checkpoint import Checkpointer
 
     if not dists:
@@ -307,6 +312,10 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
     theta0 = initial_theta(esc, base)
     opt = optax.adam(esc.lr)
     state = _state(theta0, opt.init(jnp.asarray(theta0, jnp.float32)), 0)
+    if dist.enabled():
+        out.mkdir(parents=True, exist_ok=True)
+    dist.check_shared_folder(out)  # every process restores from and checkpoints into it
+    writer = dist.is_writer()  # process 0 writes the history, the curves and theta.json; orbax writes each checkpoint once
     ck = Checkpointer(out / "es" / "ckpt", keep=esc.keep)
     hist_path = out / "history.jsonl"
     if resume:
@@ -314,12 +323,12 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
     elif ck.scan()[0]:
         raise ConfigError("--out", str(out), "holds ES checkpoints already; pass --resume or choose another folder")
     out.mkdir(parents=True, exist_ok=True)
-    if not resume:
+    if not resume and writer:
         hist_path.write_text("")
     val = [make_batch(d, esc.val_scenes, esc.val_seed + i, esc.steps) for i, d in enumerate(dists)]
     bar = None
     g0 = int(state["generation"])
-    if progress:
+    if progress and writer:
         from tqdm import tqdm
 
         bar = tqdm(total=esc.generations, initial=g0, unit="gen", desc=f"ES ({esc.what})")
@@ -327,6 +336,8 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
     half = esc.population // 2
     mask = learned_mask(esc, base)
     done = 0
+    # a stop from the heartbeat thread (a silent peer): every completed generation is checkpointed already
+    dist.on_lost(lambda missing: f"; generation {int(state['generation'])} is checkpointed: --resume continues there")
     try:
         for g in range(g0, esc.generations):
             if stop_after is not None and done >= stop_after:
@@ -355,8 +366,9 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
                        fitness_mean=float(fit.mean()), fitness_max=float(fit.max()),
                        success_mean=float(succ.mean()), grad_norm=float("nan") if grad is None else float(np.linalg.norm(grad)),
                        theta_norm=float(np.linalg.norm(np.asarray(state["theta"]))), wall_s=round(time.perf_counter() - t0, 1))
-            with open(hist_path, "a") as f:
-                f.write(json.dumps(rec) + "\n")
+            if writer:
+                with open(hist_path, "a") as f:
+                    f.write(json.dumps(rec) + "\n")
             done += 1
             if bar is not None:
                 bar.set_postfix(fit=f"{fit.mean():.3f}", val=f"{rec.get('val_success', float('nan')):.3f}", refresh=False)
@@ -366,12 +378,22 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
         rec = {"generation": final, "final": True}
         if final >= esc.generations:
             rec.update(validate(esc, val, base, theta))
-            with open(hist_path, "a") as f:
-                f.write(json.dumps(rec) + "\n")
+            if writer:
+                with open(hist_path, "a") as f:
+                    f.write(json.dumps(rec) + "\n")
+    except Exception as exc:  # noqa: BLE001 - across processes a failed collective means a lost peer
+        if not dist.enabled() or isinstance(exc, ConfigError):
+            raise
+        err = exc if isinstance(exc, dist.LostProcess) else dist.lost(exc, outcome="stopping")
+        g = int(state["generation"])  # every generation is checkpointed as it completes
+        raise dist.LostProcess(str(err) + f"; generation {g} is checkpointed: --resume continues there", err.missing) from None
     finally:
+        dist.on_lost(None)
         if bar is not None:
             bar.close()
         ck.close()
+    if not writer:
+        return {"generations": final, "interrupted": final < esc.generations, "params": params_of(esc, base, theta)}
     write_curves(out)
     (out / "theta.json").write_text(json.dumps({"what": esc.what, "generation": final, "theta": theta.tolist()}) + "\n")
     return {"generations": final, "interrupted": final < esc.generations, "theta_norm": float(np.linalg.norm(theta)),
