@@ -336,8 +336,12 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
     half = esc.population // 2
     mask = learned_mask(esc, base)
     done = 0
-    # a stop from the heartbeat thread (a silent peer): every completed generation is checkpointed already
-    dist.on_lost(lambda missing: f"; generation {int(state['generation'])} is checkpointed: --resume continues there")
+    def resume_note(missing=()) -> str:  # every completed generation is checkpointed as it completes
+        g = int(state["generation"])
+        return (f"; generation {g} is checkpointed: --resume continues there" if g > 0
+                else "; no generation completed, nothing checkpointed: start the run again")
+
+    dist.on_lost(resume_note)  # a stop from the heartbeat thread (a silent peer)
     try:
         for g in range(g0, esc.generations):
             if stop_after is not None and done >= stop_after:
@@ -385,8 +389,7 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
         if not dist.enabled() or isinstance(exc, ConfigError):
             raise
         err = exc if isinstance(exc, dist.LostProcess) else dist.lost(exc, outcome="stopping")
-        g = int(state["generation"])  # every generation is checkpointed as it completes
-        raise dist.LostProcess(str(err) + f"; generation {g} is checkpointed: --resume continues there", err.missing) from None
+        raise dist.LostProcess(str(err) + resume_note(), err.missing) from None
     finally:
         dist.on_lost(None)
         if bar is not None:
