@@ -43,11 +43,13 @@ class DistributedError(RuntimeError):
 
 
 class LostProcess(DistributedError):
-    """A process of the run stopped (``missing``: their ids)."""
+    """A process of the run stopped (``missing``: their ids; ``head``: the message without what
+    this process does about it, so an outer layer can state its own outcome, :func:`restate`)."""
 
-    def __init__(self, msg: str, missing: tuple[int, ...]):
+    def __init__(self, msg: str, missing: tuple[int, ...], head: str | None = None):
         super().__init__(msg)
         self.missing = missing
+        self.head = head or msg
 
 
 @dataclasses.dataclass(frozen=True)
@@ -416,7 +418,16 @@ def lost(exc: BaseException, outcome: str = "stopping, no outputs written") -> L
     gone = missing_processes()
     first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
     who = ", ".join(str(i) for i in gone) if gone else "unknown"
-    return LostProcess(f"process {s.process_id} of {s.num_processes}: lost process {who} ({first}); {outcome}", gone)
+    head = f"process {s.process_id} of {s.num_processes}: lost process {who} ({first})"
+    return LostProcess(f"{head}; {outcome}", gone, head)
+
+
+def restate(exc: BaseException, outcome: str) -> LostProcess:
+    """The lost-peer error of ``exc`` with this layer's ``outcome``: a training run that lost a peer
+    inside a sweep it called says what it checkpointed, not the sweep's "no outputs written"."""
+    if isinstance(exc, LostProcess):
+        return LostProcess(f"{exc.head}; {outcome}", exc.missing, exc.head)
+    return lost(exc, outcome)
 
 
 def writer_after_loss(missing: tuple[int, ...]) -> bool:

@@ -50,6 +50,17 @@ def test_settings_from_flags_environment_and_slurm():
         dist.settings_from(environ={"COVG_NUM_PROCESSES": "two"})
 
 
+
+def test_a_lost_peer_restated_by_an_outer_layer_carries_that_layers_outcome_alone():
+    # the ES (or a training stage) loses a peer inside a sweep it called: the line names the lost
+    # process once and says what was checkpointed, not the sweep's "no outputs written"
+    inner = dist.LostProcess("process 0 of 2: lost process 1 (Gloo AllGather failed); stopping, no outputs written", (1,),
+                             "process 0 of 2: lost process 1 (Gloo AllGather failed)")
+    outer = dist.restate(inner, "stopping; generation 2 is checkpointed: --resume continues there")
+    assert str(outer) == "process 0 of 2: lost process 1 (Gloo AllGather failed); stopping; generation 2 is checkpointed: --resume continues there"
+    assert outer.missing == (1,) and dist.restate(outer, "x").head == inner.head
+    assert dist.LostProcess("m", (0,)).head == "m"
+
 # slow tier (the CI run's 20-minute rule): two processes each compile the closed loop (~80-120 s); the
 # fast suite keeps two real processes that join and exit, one that never joins, one killed
 @pytest.mark.slow

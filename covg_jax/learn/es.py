@@ -388,8 +388,7 @@ def train_es(dists: list[Distribution], esc: ESConfig, out: str | Path, base: ct
     except Exception as exc:  # noqa: BLE001 - across processes a failed collective means a lost peer
         if not dist.enabled() or isinstance(exc, ConfigError):
             raise
-        err = exc if isinstance(exc, dist.LostProcess) else dist.lost(exc, outcome="stopping")
-        raise dist.LostProcess(str(err) + resume_note(), err.missing) from None
+        raise dist.restate(exc, "stopping" + resume_note()) from None
     finally:
         dist.on_lost(None)
         if bar is not None:

@@ -269,7 +269,7 @@ class _StageRun:
                 raise
             err = exc if isinstance(exc, dist.LostProcess) else dist.lost(exc, outcome="stopping")
             note = _save_after_loss(err.missing, stage, self.state, self.saved, self.checkpoint)
-            raise dist.LostProcess(str(err) + note, err.missing) from None
+            raise dist.restate(err, "stopping" + note) from None
         finally:
             dist.on_lost(None)
             if bar is not None:
