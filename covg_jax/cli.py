@@ -317,7 +317,7 @@ def _cmd_evaluate(args) -> int:
 
     md = (__import__("pathlib").Path(args.out) / "evaluate.md").read_text()
     print(terminal.markdown_section(md, "Overview") or md)
-    print(f"wrote {args.out}: evaluate.md (per family: intervals, time to success, collisions, final error, failure reasons), "
+    print(f"wrote {args.out}: evaluate.md (per family: intervals, time to success, collisions, final error, clearance, failure reasons), "
           f"evaluate.json, evaluate.png, per_scene.csv ({summary['timing']['total_s']:.0f} s)")
     return 0
 
@@ -424,7 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="paired comparison of methods and bundles on the scene families (docs/evaluate.md)",
                        description="Run every method on the same scenes, keys and fault draws of each scene family of a suite "
                                    "and compare it with the reference, paired per scene: success, SPL, time to success, "
-                                   "collisions, final error and failure reasons with 95%% intervals, written as "
+                                   "collisions, final error, minimum clearance and failure reasons with 95%% intervals, written as "
                                    "evaluate.md, evaluate.json, evaluate.png and per_scene.csv.")
     e.add_argument("--suite", default="suite", metavar="FILE|NAME",
                    help="a suite file, or the name of one in configs/evaluate/ (default suite: paper, random, dense, "

@@ -159,6 +159,7 @@ def test_tiny_end_to_end(tmp_path, capsys):
     assert fam["scenes"] == 2 and fam["seed"] == 7101 and fam["steps"] == 20
     twin = fam["methods"]["twin"]
     assert twin["vs_reference"]["success"]["diff"] == 0.0 and twin["vs_reference"]["final_error_px"]["diff"] == 0.0
+    assert twin["vs_reference"]["min_clearance_m"]["diff"] == 0.0 and twin["min_clearance_m_median"] > 0  # no collision in 20 steps
     assert set(fam["methods"]) == {"IBVS (Z*)", "twin"}
     rows = (out / "per_scene.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 2
@@ -170,6 +171,7 @@ def test_tiny_end_to_end(tmp_path, capsys):
     assert again["success"] == twin["success"] and again["reasons"] == twin["reasons"] and again["scenes"] == twin["scenes"]
     md = (out / "evaluate.md").read_text()
     assert "## tiny" in md and "(reference)" in md and "evaluate.png" in md
+    assert "Δ min clearance m (median) [95% CI]" in md and "+0.000 [+0.000, +0.000]" in md
     ev.render(out)  # the report re-rendered from evaluate.json is the same
     assert (out / "evaluate.md").read_text() == md
 

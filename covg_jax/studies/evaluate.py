@@ -505,6 +505,7 @@ def method_summary(m: dict, ref: dict | None, valid: np.ndarray) -> dict:
         "time_to_success_s_median": _median(sel["time_to_success_s"]),
         "collision": _rate(sel["collision"]),
         "final_error_px_median": _median(sel["final_error_px"]),
+        "min_clearance_m_median": _median(sel["min_clearance_m"]),
         "reasons": reasons,
     }
     if ref is not None:
@@ -515,6 +516,7 @@ def method_summary(m: dict, ref: dict | None, valid: np.ndarray) -> dict:
             "time_to_success_s": paired(sel["time_to_success_s"], r["time_to_success_s"], "median"),
             "collision": paired(sel["collision"], r["collision"]),
             "final_error_px": paired(sel["final_error_px"], r["final_error_px"], "median"),
+            "min_clearance_m": paired(sel["min_clearance_m"], r["min_clearance_m"], "median"),
         }
     return out
 
@@ -727,7 +729,8 @@ def family_table(fr: dict) -> str:
     """The Markdown table of one family: a row per method."""
     header = ["method", "success % [95% CI]", "Δ success pp [95% CI]", "SPL [95% CI]", "Δ SPL [95% CI]",
               "time to success s (median)", "Δ time s (median) [95% CI]", "collision % [95% CI]", "Δ collision pp [95% CI]",
-              "final error px (median)", "Δ final error px (median) [95% CI]", "end reasons other than success (scenes)"]
+              "final error px (median)", "Δ final error px (median) [95% CI]", "min clearance m (median)",
+              "Δ min clearance m (median) [95% CI]", "end reasons other than success (scenes)"]
     rows = []
     for label, r in fr["methods"].items():
         vs = r.get("vs_reference")
@@ -737,7 +740,8 @@ def family_table(fr: dict) -> str:
         fails = ", ".join(f"{k} {v}" for k, v in r["reasons"].items() if k != "success") or "none"
         rows.append([label, _pct(r["success"]), _delta(g("success"), 100), spl_s, _delta(g("spl"), 1, 3),
                      _num(r["time_to_success_s_median"], 1), _delta(g("time_to_success_s"), 1, 1), _pct(r["collision"]),
-                     _delta(g("collision"), 100), _num(r["final_error_px_median"], 2), _delta(g("final_error_px"), 1, 2), fails])
+                     _delta(g("collision"), 100), _num(r["final_error_px_median"], 2), _delta(g("final_error_px"), 1, 2),
+                     _num(r.get("min_clearance_m_median", float("nan")), 3), _delta(vs.get("min_clearance_m", {"n": 0}) if vs else None, 1, 3), fails])
     return markdown_table(header, rows)
 
 
@@ -749,7 +753,8 @@ def markdown(summary: dict) -> str:
         "Methods: " + ", ".join(f"{m['label']} (`{m['spec']}`)" for m in s["methods"]) + f"; reference: **{s['reference']}**. "
         f"{s['dtype']}, seed offset {s['seed_offset']}, {s['date']}. Every method runs on the same scenes, episode keys and "
         f"fault draws of a family; Δ = method − reference, paired per scene (success and collision: Newcombe's paired "
-        f"score interval; SPL (mean), time to success (median, scenes both solved) and final error (median): "
+        f"score interval; SPL (mean), time to success (median, scenes both solved), final error and the episode's "
+        f"minimum footprint clearance (medians): "
         f"{s['bootstrap']['reps']}-resample bootstrap over scenes, seed {s['bootstrap']['seed']}).\n",
         "## Overview: success % / mean SPL\n",
     ]
