@@ -391,10 +391,17 @@ COVG_CONTROLLER_KEYS = ("guidance", "horizon", "q_track", "q_theta", "r", "s", "
                         "vicg", "adp", "depth")
 
 
+# sensor noise levels are conditions a bundle is trained or run under (as ``sim.pixel_noise_std``
+# and ``faults.*``, never part of the match), not what its parameters are for: the ES bundle is
+# trained over the realistic family's 1 cm of lidar range noise and applies there
+CONDITION_KEYS = {"lidar": ("range_noise_std",)}
+
+
 def _param_relevant(d: dict) -> dict:
     c = {k: d["controller"].get(k) for k in COVG_CONTROLLER_KEYS}
     c["guidance"] = d["controller"].get("guidance")
-    return {"camera": d["camera"], "robot": d["robot"], "lidar": d["lidar"], "controller": c, "dt": d["sim"]["dt"]}
+    lidar = {k: v for k, v in d["lidar"].items() if k not in CONDITION_KEYS["lidar"]}
+    return {"camera": d["camera"], "robot": d["robot"], "lidar": lidar, "controller": c, "dt": d["sim"]["dt"]}
 
 
 def manifest_config(man: dict) -> Config:
@@ -408,7 +415,8 @@ def manifest_config(man: dict) -> Config:
 
 
 def compatible(cfg: Config, bundle_cfg: Config) -> bool:
-    """True when a bundle trained with ``bundle_cfg`` applies to ``cfg`` unchanged."""
+    """True when a bundle trained with ``bundle_cfg`` applies to ``cfg`` unchanged: the same camera,
+    robot, lidar (its noise level aside, :data:`CONDITION_KEYS`), ``sim.dt`` and CoVG-MPC settings."""
     a = json.loads(json.dumps(_param_relevant(config_to_dict(cfg))))
     b = json.loads(json.dumps(_param_relevant(config_to_dict(bundle_cfg))))
     return a == b

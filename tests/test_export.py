@@ -151,6 +151,12 @@ def test_default_params_matches_config(tmp_path):
     assert export.default_params(replace(CFG, **{"controller.q_theta": 0.0}), directory=tmp_path / "ck") is None
     assert export.default_params(replace(CFG, **{"controller.adp.enabled": False}), directory=tmp_path / "ck") is None
     assert export.default_params(CFG, directory=tmp_path / "none") is None
+    # sensor noise is a condition, not what the parameters are for (bundle.CONDITION_KEYS): the
+    # realistic family's 1 cm of range noise and 1 px of pixel noise keep the bundle; the lidar's
+    # beams and sim.dt do not
+    assert export.default_params(replace(CFG, **{"lidar.range_noise_std": 0.01, "sim.pixel_noise_std": 1.0}), directory=tmp_path / "ck") is not None
+    assert export.default_params(replace(CFG, **{"lidar.num_beams": CFG.lidar.num_beams + 2}), directory=tmp_path / "ck") is None
+    assert export.default_params(replace(CFG, **{"sim.dt": 2 * CFG.sim.dt}), directory=tmp_path / "ck") is None
 
 
 def test_committed_bundle_loads_for_paper_sim():
