@@ -11,6 +11,7 @@ from typing import Any
 
 import jax.numpy as jnp
 
+from covg_jax.control import context as _context
 from covg_jax.config import (Config, ConfigError, _key_name, build_dataclass, read_yaml_file, replace as cfg_replace, resolve_config,
                              rule_field as _f)
 
@@ -43,13 +44,35 @@ class RBFStageConfig:
 
 
 @dataclass(frozen=True)
+class ContextStageConfig:
+    """The context map (D10-D11) by gradients through windows of the closed loop (``train.context``;
+    learn/stage_context.py): the second training signal beside the evolution strategy (learn/es.py)."""
+
+    dtype: str = _f("float64", choices=("float32", "float64"))
+    updates: int = _f(40, ge=0)
+    batch: int = _f(32, ge=1)  # slots per update
+    window: int = _f(8, ge=1)  # closed-loop steps per slot, differentiated through
+    lr: float = _f(0.05, gt=0.0)  # Adam on the logits' parameters
+    schedules: tuple[str, ...] = _f(_context.SCHEDULES)  # the schedules (columns) learned; the others stay where they start
+    features: tuple[str, ...] = _f(_context.FEATURES)  # the rows of the affine part A learned
+    learn_bias: bool = True  # the bias b of the learned schedules (false: o = A^T c alone moves, so c = 0 keeps the default)
+    learn_weights: bool = False  # the RBF weights W of the learned schedules
+
+    def _check(self, path: str) -> None:
+        for key, names, known in (("schedules", self.schedules, _context.SCHEDULES), ("features", self.features, _context.FEATURES)):
+            if not names or len(set(names)) != len(names) or any(x not in known for x in names):
+                raise ConfigError(f"{path}.{key}", list(names), f"a non-empty list of distinct names among {', '.join(known)}")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Training settings (the ``train:`` section of a ``configs/train_*.yaml``): what every stage
-    shares, and one section per stage (``critic``, ``rbf``), read by the strict config loader
+    shares, and one section per stage (``critic``, ``rbf``, ``context``), read by the strict config loader
     (``config.build_dataclass``: an unknown key or a value against its rule is a one-line
     :class:`ConfigError` naming ``train.<section>.<key>``)."""
 
-    mode: str = _f("both", choices=("critic", "both"))  # critic: stage 1 only; both: stage 1 then 2
+    # critic: stage 1 only; both: stage 1 then 2; context: the context map by gradients (learn/stage_context.py)
+    mode: str = _f("both", choices=("critic", "both", "context"))
     seed: int = 0  # update keys
     train_seed: int = 1  # training scenes
     val_seed: int = 2  # validation scenes (must differ from train_seed)
@@ -72,6 +95,7 @@ class TrainConfig:
     keep: int = _f(3, ge=1)
     critic: CriticStageConfig = CriticStageConfig()
     rbf: RBFStageConfig = RBFStageConfig()
+    context: ContextStageConfig = ContextStageConfig()
 
     def _check(self, path: str) -> None:
         if self.train_seed == self.val_seed:
@@ -93,7 +117,7 @@ class TrainConfig:
         return int(getattr(self, stage).updates)
 
     def stages(self) -> tuple[str, ...]:
-        return ("critic",) if self.mode == "critic" else ("critic", "rbf")
+        return {"critic": ("critic",), "both": ("critic", "rbf"), "context": ("context",)}[self.mode]
 
 
 # the flat keys of the training files before the sections (2026-12-24): refused with where they went

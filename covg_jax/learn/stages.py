@@ -3,10 +3,10 @@ stage is one file building a ``learn.stage.Stage``, listed here (no existing sta
 
 from __future__ import annotations
 
-from covg_jax.learn import stage_critic, stage_rbf
+from covg_jax.learn import stage_context, stage_critic, stage_rbf
 from covg_jax.learn.stage import Stage
 
-STAGES: dict[str, Stage] = {s.name: s for s in (stage_critic.STAGE, stage_rbf.STAGE)}
+STAGES: dict[str, Stage] = {s.name: s for s in (stage_critic.STAGE, stage_rbf.STAGE, stage_context.STAGE)}
 ORDER = tuple(STAGES)  # a stage's index here folds its PRNG key out of train.seed
 
 
