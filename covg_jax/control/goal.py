@@ -174,7 +174,11 @@ def gauss_newton(q: Array, x: Array, s: Array, visible: Array, K: camera.Intrins
         lam = damping * (jnp.trace(JtJ) / 4.0 + 1.0)
         dq = -solve_spd(JtJ + lam * eye, jnp.sum(J * r[:, None], axis=0))
         # trust region: at most 1 m and 0.3 rad per iteration
-        scale = jnp.minimum(1.0, 1.0 / jnp.maximum(jnp.linalg.norm(dq[:2]), 1e-9))
+        # |dq_xy| with a finite derivative at dq = 0 (a converged iterate: linalg.norm's is 0/0, a
+        # NaN through every later step of a differentiated window); the same value
+        n2 = jnp.sum(dq[:2] * dq[:2])
+        nxy = jnp.where(n2 > 0, jnp.sqrt(jnp.where(n2 > 0, n2, 1.0)), 0.0)
+        scale = jnp.minimum(1.0, 1.0 / jnp.maximum(nxy, 1e-9))
         scale = jnp.minimum(scale, 0.3 / jnp.maximum(jnp.max(jnp.abs(dq[2:])), 1e-9))
         qn = qq + scale * dq
         return jnp.where(jnp.all(jnp.isfinite(qn)), qn, qq)
