@@ -86,4 +86,4 @@ def update_fn(cfg: Config, tc: TrainConfig):
     return jax.jit(update)
 
 
-STAGE = Stage(name="context", loss_title="closed-loop objective J over windows (gradients through the QP)", init=init, update_fn=update_fn)
+STAGE = Stage(name="context", loss_title="J over windows, gradients", init=init, update_fn=update_fn)

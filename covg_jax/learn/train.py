@@ -3,10 +3,11 @@
 Modules by concern: ``settings`` (the ``train:`` section), ``rollout`` (slots and windows of the sweeps' own
 episode loop, the start buffers' collection), ``sharding`` (slots over devices and processes), ``buffers``
 (the saved start buffers), ``objectives`` (J, the TD loss, validation figures), ``stage`` / ``stages`` and one
-file per stage (``stage_critic``, ``stage_rbf``), ``history`` (history, curves, run.json); this module runs
+file per stage (``stage_critic``, ``stage_rbf``, ``stage_context``), ``history`` (history, curves, run.json); this module runs
 the stages (resume, checkpoints, progress, data parallelism across processes).
 
-Two stages (``train.mode``: ``critic`` = stage 1 only, ``both`` = stage 1 then stage 2):
+Stages (``train.mode``: ``critic`` = stage 1 only, ``both`` = stage 1 then stage 2, ``context`` = the
+context map of D10-D11 by gradients through windows, learn/stage_context.py, alone):
 
 1. **Critic** (eq. 45-47): batched TD on transitions ``(e_k, kappa_k, c_k, e_{k+1}, kappa_{k+1})``
    of the closed loop, by optax on ``L = logm(P)`` (``CriticParams.L_risk / L_safe``), so every
