@@ -95,7 +95,7 @@ def _related(err: str, mutated: str) -> bool:
 def _finite_everywhere(d) -> bool:
     if isinstance(d, dict):
         return all(_finite_everywhere(v) for v in d.values())
-    if isinstance(d, list):
+    if isinstance(d, (list, tuple)):  # a tuple: a list setting (train.context.schedules)
         return all(_finite_everywhere(v) for v in d)
     if isinstance(d, float):
         return math.isfinite(d)
