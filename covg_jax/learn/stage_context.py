@@ -47,6 +47,11 @@ def mask(tc: TrainConfig, ctx: context.ContextParams) -> context.ContextParams:
                        bias=jnp.asarray(bias, dt), linear=jnp.asarray(linear, dt), weights=jnp.asarray(weights, dt))
 
 
+def _norm(tree) -> jax.Array:
+    """The global 2-norm of a pytree (optax's own is deprecated under two names across versions)."""
+    return jnp.sqrt(sum(jnp.sum(jnp.square(a)) for a in jax.tree_util.tree_leaves(tree)))
+
+
 def context_optimizer(tc: TrainConfig):
     return optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(tc.grad_clip), optax.adam(tc.context.lr)),
                                  max_consecutive_errors=2**31 - 1)
@@ -78,7 +83,7 @@ def update_fn(cfg: Config, tc: TrainConfig):
         ctx = optax.apply_updates(params.context, upd)
         o = context.outputs(ctx, jnp.ones(len(context.FEATURES), ctx.bias.dtype))  # the logits at c = 1 (a clean plant, every margin full)
         new = {"step": state["step"] + 1, "key": key, "params": params.replace(context=ctx), "opt_state": opt_state}
-        metrics = {"loss": loss, "grad_norm": jnp.where(finite, optax.global_norm(g), 0.0), "skipped": ~finite,
+        metrics = {"loss": loss, "grad_norm": jnp.where(finite, _norm(g), 0.0), "skipped": ~finite,
                    "track": terms[0], "clearance": terms[1], "fov": terms[2], "effort": terms[3],
                    **{f"logit_{n}_at_1": o[i] for i, n in enumerate(context.SCHEDULES) if n in tc.context.schedules}}
         return new, metrics
