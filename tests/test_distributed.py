@@ -27,6 +27,21 @@ def _covg(args, **kw):
     return subprocess.Popen([sys.executable, "-m", "covg_jax.cli", *args], env=_env(), text=True, **kw)
 
 
+def _one_then_two_processes(common: list, tmp_path, timeout: int) -> None:
+    """``covg COMMON`` in one process into tmp_path/one, then in two joined processes into
+    tmp_path/two; both succeed and process 1 says it left the writing to process 0."""
+    one = _covg(common + ["--out", str(tmp_path / "one")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, err = one.communicate(timeout=timeout)
+    assert one.returncode == 0, err[-2000:]
+    port = dist.free_port()
+    multi = common + ["--out", str(tmp_path / "two"), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                      "--distributed-timeout", "120"]
+    procs = [_covg(multi + ["--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path) for i in (1, 0)]
+    outs = [p.communicate(timeout=timeout) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    assert "process 1: done" in outs[0][0]
+
+
 def _rows(path: Path) -> list[dict]:
     with open(path) as fh:
         return list(csv.DictReader(fh))
@@ -67,17 +82,7 @@ def test_a_lost_peer_restated_by_an_outer_layer_carries_that_layers_outcome_alon
 def test_two_process_sweep_equals_the_one_process_sweep(tmp_path):
     """The same 6 scenes (IBVS, 20 steps): per_scene.csv from 2 processes has the single process's
     outcomes exactly and its continuous figures to float32 round-off; process 1 writes nothing."""
-    common = SWEEP + ["--scenes", "6", "--steps", "20", "--no-progress"]
-    one = _covg(common + ["--out", str(tmp_path / "one")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, err = one.communicate(timeout=600)
-    assert one.returncode == 0, err[-2000:]
-    port = dist.free_port()
-    multi = common + ["--out", str(tmp_path / "two"), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                      "--distributed-timeout", "120"]
-    procs = [_covg(multi + ["--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path) for i in (1, 0)]
-    outs = [p.communicate(timeout=600) for p in procs]
-    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
-    assert "process 1: done" in outs[0][0]
+    _one_then_two_processes(SWEEP + ["--scenes", "6", "--steps", "20", "--no-progress"], tmp_path, 600)
     a, b = _rows(tmp_path / "one" / "per_scene.csv"), _rows(tmp_path / "two" / "per_scene.csv")
     assert len(a) == len(b) == 6
     exact = ("scene", "valid", "success", "collision", "stall", "lost", "steps", "reason", "oracle_solvable", "reached_goal")
@@ -178,17 +183,7 @@ def test_two_process_es_equals_the_one_process_es(tmp_path):
 
     f = tmp_path / "es.yaml"
     f.write_text(ES_FILE)
-    common = ["train", str(f), "--set", "sim.steps=20", "--no-progress"]
-    one = _covg(common + ["--out", str(tmp_path / "one")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, err = one.communicate(timeout=900)
-    assert one.returncode == 0, err[-2000:]
-    port = dist.free_port()
-    multi = common + ["--out", str(tmp_path / "two"), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                      "--distributed-timeout", "120"]
-    procs = [_covg(multi + ["--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path) for i in (1, 0)]
-    outs = [p.communicate(timeout=900) for p in procs]
-    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
-    assert "process 1: done" in outs[0][0]
+    _one_then_two_processes(["train", str(f), "--set", "sim.steps=20", "--no-progress"], tmp_path, 900)
     ta = json.loads((tmp_path / "one" / "theta.json").read_text())
     tb = json.loads((tmp_path / "two" / "theta.json").read_text())
     assert ta["generation"] == tb["generation"] == 2

@@ -22,8 +22,6 @@ by-product that is exact where the 3D structure of s* is (no motion needed, unli
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -181,9 +179,9 @@ def gauss_newton(q: Array, x: Array, s: Array, visible: Array, K: camera.Intrins
         n2 = jnp.sum(dq[:2] * dq[:2])
         nxy = jnp.where(n2 > 0, jnp.sqrt(jnp.where(n2 > 0, n2, 1.0)), 0.0)
         scale = jnp.minimum(1.0, 1.0 / jnp.maximum(nxy, 1e-9))
-        # the larger angle step, as an elementwise maximum (reduce_max's derivative divides by the
-        # number of ties); the same value
-        dang = functools.reduce(jnp.maximum, [jnp.abs(dq[i]) for i in range(2, dq.shape[0])])
+        # the larger of the two angle steps, as an elementwise maximum (reduce_max's derivative
+        # divides by the number of ties); the same value
+        dang = jnp.maximum(jnp.abs(dq[2]), jnp.abs(dq[3]))
         scale = jnp.minimum(scale, 0.3 / jnp.maximum(dang, 1e-9))
         qn = qq + scale * dq
         return jnp.where(jnp.all(jnp.isfinite(qn)), qn, qq)
