@@ -49,6 +49,7 @@ TYPES = {
 }
 INPUTS = ("features", "scan", "joints", "odom")
 MARKER_PERIOD_S = 1.0  # the scene's markers are re-sent this often (a viewer seeking mid-bag shows them)
+MAX_GAP_S = 600.0  # a longer silence between two messages of one topic is a damaged stamp, not a recording
 
 
 class BagError(ValueError):
@@ -436,6 +437,9 @@ def read_bag(path: str | Path, topics: dict | None = None, required=INPUTS) -> B
                 if topic is None:
                     stop.append(f"a message on an undeclared channel {rec.channel_id}")
                     break
+                if not 0 <= rec.log_time < 2**63:  # a damaged stamp: ROS time is int64 nanoseconds
+                    stop.append(f"a message stamped {rec.log_time} ns, beyond int64")
+                    break
                 found[topic][1] += 1
                 count += 1
                 role = by_topic.get(topic)
@@ -467,6 +471,10 @@ def read_bag(path: str | Path, topics: dict | None = None, required=INPUTS) -> B
             i = int(np.argmax(d <= 0)) + 1
             kind = "duplicate" if d[i - 1] == 0 else "unsorted"
             raise BagError(f"bag {path}: {topic}: {kind} stamps at message {i} ({tt[i] * 1e-9:.9f} s after {tt[i - 1] * 1e-9:.9f} s)")
+        if np.any(d > MAX_GAP_S * 1e9):  # replay ticks through the whole span: refuse one of years
+            i = int(np.argmax(d > MAX_GAP_S * 1e9)) + 1
+            raise BagError(f"bag {path}: {topic}: a gap of {d[i - 1] * 1e-9:.3g} s before message {i} "
+                           f"(more than {MAX_GAP_S:g} s: a damaged stamp)")
         vals = []
         for i, blob in enumerate(data):
             try:

@@ -132,6 +132,14 @@ def _error(path, capsys):
     return msg
 
 
+def test_a_stamp_beyond_int64_ends_the_read_there(recorded, tmp_path):
+    """... or past int64 nanoseconds (MCAP stores u64): the read stops at that message, as at a cut."""
+    src = recorded[0] / "episode"
+    big = _rewrite(src, tmp_path / "big", lambda tp, i, t: (tp, 2**63 + 7 if tp == "/odom" and i == STEPS - 1 else t))
+    got = bag.read_bag(big)
+    assert "beyond int64" in got.truncated and len(got.series["odom"].t_ns) == STEPS - 1
+
+
 def test_bad_bags_give_one_line_errors(recorded, tmp_path, capsys):
     src = recorded[0] / "episode"
     missing = _rewrite(src, tmp_path / "missing", lambda tp, i, t: None if tp == "/scan" else (tp, t))
@@ -142,6 +150,9 @@ def test_bad_bags_give_one_line_errors(recorded, tmp_path, capsys):
     assert "/odom: duplicate stamps at message 7" in _error(dup, capsys)
     uns = _rewrite(src, tmp_path / "unsorted", lambda tp, i, t: (tp, t - 120_000_000 if tp == "/odom" and i == 9 else t))
     assert "/odom: unsorted stamps at message 9" in _error(uns, capsys)
+    # a flipped high byte of a stamp: a gap of years (replay would tick through all of it) ...
+    gap = _rewrite(src, tmp_path / "gap", lambda tp, i, t: (tp, t + 10**17 if tp == "/odom" and i == STEPS - 1 else t))
+    assert f"/odom: a gap of 1e+08 s before message {STEPS - 1}" in _error(gap, capsys)
     empty = tmp_path / "empty"
     empty.mkdir()
     assert "no .mcap file" in _error(empty, capsys)
