@@ -1,6 +1,6 @@
 """The config, bundle and online-step fuzz tests under the hypothesis "long" profile (tests/conftest.py).
 
-    PYTHONPATH=. python experiments/fuzz_long.py [--examples 1000] [--only config|bundle|online] [--seed S]
+    PYTHONPATH=. python experiments/fuzz_long.py [--examples 1000] [--only config|bundle|online|bag] [--seed S]
 
 Runs ``pytest`` on the fuzz tests of FILES (config, bundle, and the OnlineController.step fuzz) with ``HYPOTHESIS_PROFILE=long``
 and ``FUZZ_EXAMPLES=<examples>`` (examples per property test; the default run uses the "ci" profile),
@@ -24,7 +24,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 FILES = {"config": "tests/test_fuzz_config.py", "bundle": "tests/test_fuzz_bundle.py",
-         "online": "tests/test_guard.py::test_fuzz_online_step_never_fails_open"}  # OnlineController.step sequences
+         "online": "tests/test_guard.py::test_fuzz_online_step_never_fails_open",  # OnlineController.step sequences
+         "bag": "tests/test_bag.py::test_fuzzed_bags_never_fail_other_than_with_a_bag_error"}  # cut / damaged MCAP bags, replayed
 # hypothesis --hypothesis-show-statistics, one line per phase (explicit, reuse, generate, shrink):
 # "- 30 passing, 0 failing, and 0 invalid test cases" (older: "30 passing examples, 0 failing examples, ...")
 _STAT = re.compile(r"(\d+) passing(?: examples?)?, (\d+) failing(?: examples?)?,(?: and)? (\d+) invalid")

@@ -181,7 +181,7 @@ def test_a_cut_bag_replays_up_to_the_cut(recorded, controller, tmp_path):
     np.testing.assert_allclose(res.u[: n - 1], full.u[: n - 1], atol=1e-12)  # the same commands before the cut
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])  # examples: the profile (conftest.py)
 @given(data=st.data())
 def test_fuzzed_bags_never_fail_other_than_with_a_bag_error(recorded, controller, tmp_path_factory, data):
     """Cut at any byte, or bytes overwritten anywhere: either a BagError with one line, or a bag

@@ -393,6 +393,21 @@ def test_odometry_jump_is_flagged_and_not_learned(rig):
     assert not d.oc.status.learned and d.oc.status.detail["odometry_jump_m"] > 4.9
 
 
+def test_a_jump_across_the_float_range_is_flagged_without_a_warning(rig):
+    """Two finite poses whose difference overflows (the online fuzz found numpy's overflow warning
+    there): an infinite jump, flagged as any other."""
+    import warnings
+
+    d = Driver(rig)
+    bp = d.clean["base_pose"].copy()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        d.step(base_pose=np.array([-1e308, -1e308, 0.0]))
+        d.step(base_pose=np.array([1e308, 1e308, bp[2]]))
+    assert_status(d.oc, "degraded", "odometry_jump")
+    assert d.oc.status.detail["odometry_jump_m"] == np.inf
+
+
 # --------------------------------------------------------------------------------------------
 # Fuzzing: random sequences of clean and corrupted samples (hypothesis profile from conftest)
 # --------------------------------------------------------------------------------------------

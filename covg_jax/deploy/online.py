@@ -285,7 +285,8 @@ class OnlineController:
                 reasons.append("target_lost_timeout")
         if self.last_time is not None and "odometry_nonfinite" not in reasons:
             reach = g.max_odometry_jump_m + cfg.robot.v_max * abs(t - self.last_time)
-            jump = float(np.hypot(*(clean.base_pose[:2] - self._last_pose[:2])))
+            with np.errstate(over="ignore"):  # poses near the float range: an infinite jump, flagged below
+                jump = float(np.hypot(*(clean.base_pose[:2] - self._last_pose[:2])))
             if not jump <= reach:
                 reasons.append("odometry_jump")
                 detail["odometry_jump_m"] = jump
