@@ -61,6 +61,11 @@ def test_partial_step_folder_falls_back_to_newest_good(three):
     assert step == 3 and _same(st, _state(3.0))
 
 
+# orbax reads the garbage through tensorstore futures on an event loop of its own; after the read
+# fails and that loop is closed, a late future's callback raises "Event loop is closed" inside
+# asyncio (an unraisable exception, reported by pytest as a warning in whole-suite runs only, from
+# orbax's internals: our manager is closed in a finally). Only that report is ignored, only here.
+@pytest.mark.filterwarnings("ignore:Exception ignored in:pytest.PytestUnraisableExceptionWarning")
 def test_corrupted_data_files_fall_back(three):
     for f in (three.directory / "4" / "state").rglob("*"):
         if f.is_file() and f.stat().st_size > 0 and "d" in f.parts[-2:-1]:
