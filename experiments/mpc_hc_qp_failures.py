@@ -37,34 +37,39 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--chunk", type=int, default=32)
     ap.add_argument("--backends", default="active_set,ipm")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
+    ap.add_argument("--dtype", default="float64", choices=("float32", "float64"))
     args = ap.parse_args(argv)
 
     import jax
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
-    from covg_jax.config import replace, resolve_config
+    dtype = jnp.dtype(args.dtype)
+    from covg_jax.config import apply_sets, replace, resolve_config
     from covg_jax.control import controller as ctl, controllers
     from covg_jax.sim import episode as sim, sweep
     from covg_jax.studies.reproduce import RANDOM_OVERRIDES
 
     base = replace(resolve_config("paper_sim"), **RANDOM_OVERRIDES)
-    scenes = sweep.make_scenes(base, args.scenes, args.seed, fixed=False, dtype=jnp.float64)
+    base = apply_sets(base, args.set)
+    scenes = sweep.make_scenes(base, args.scenes, args.seed, fixed=False, dtype=dtype)
     keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(args.seed), 2), args.scenes)
     valid = np.asarray(scenes.valid, bool)
-    figures: dict = {"scenes": int(valid.sum()), "seed": args.seed, "steps": base.sim.steps, "dt_s": base.sim.dt,
+    figures: dict = {"scenes": int(valid.sum()), "seed": args.seed, "dtype": args.dtype, "steps": base.sim.steps, "dt_s": base.sim.dt,
                      "horizon": base.controller.horizon}
     print(f"MPC-HC on {int(valid.sum())} valid random scenes (seed {args.seed}, dt {base.sim.dt} s, H {base.controller.horizon}, "
-          f"{base.sim.steps} steps), float64")
+          f"{base.sim.steps} steps), {args.dtype}")
     print(f"{'backend':<11} {'success':>8} {'stall':>7} {'solves':>7} {'failed':>8} " + " ".join(f"{s:>10}" for s in STATUS)
           + f" {'fail inside r_f':>16} {'wall s':>7}")
     for backend in args.backends.split(","):
-        cfg = replace(controllers.configure(base, "mpc_hc"), **{"qp.backend": backend})
-        params = ctl.init_params(cfg, jnp.float64)
+        cfg = replace(controllers.configure(base, "mpc_hc"), **{"controller.qp.backend": backend})
+        params = ctl.init_params(cfg, dtype)
         run = jax.jit(jax.vmap(lambda sc, k: sim.rollout(cfg, params, sc, k)))
         counts = np.zeros(4, np.int64)
         solves = failed = inside = 0
         bins = np.zeros(len(MARGIN_BINS_M) + 1, np.int64)
+        margins = []
         success = stall = 0
         t0 = time.perf_counter()
         for a in range(0, args.scenes, args.chunk):
@@ -84,6 +89,7 @@ def main(argv=None) -> int:
             solves += int(act.sum())
             failed += int(np.sum(act & fail))
             inside += int(np.sum(act & fail & (margin < 0)))
+            margins.append(margin[act & fail])
             bins += np.bincount(np.digitize(margin[act & fail], MARGIN_BINS_M), minlength=len(bins))
             success += int(np.sum(np.asarray(m.success)[v]))
             stall += int(np.sum(np.asarray(m.stall)[v]))
@@ -92,12 +98,15 @@ def main(argv=None) -> int:
         row = {"success_rate": success / n, "stall_rate": stall / n, "solves": solves, "failed": failed,
                "failure_rate": failed / max(solves, 1), "failed_inside_r_f": inside, "wall_s": round(wall, 1)}
         row.update({f"failed_{s}": int(c) for s, c in zip(STATUS, counts)})
+        mf = np.concatenate(margins) if margins else np.zeros(0)
+        row["failed_margin_quantiles_m"] = {f"q{q}": float(np.percentile(mf, q)) if mf.size else None for q in (5, 25, 50, 75, 95)}
         row["failed_by_margin_m"] = {"<0": int(bins[0]), "0-0.05": int(bins[1]), "0.05-0.2": int(bins[2]), ">=0.2": int(bins[3])}
         figures[backend] = row
         print(f"{backend:<11} {100 * row['success_rate']:7.1f}% {100 * row['stall_rate']:6.1f}% {solves:7d} "
               f"{100 * row['failure_rate']:7.2f}% " + " ".join(f"{int(c):10d}" for c in counts)
               + f" {inside:16d} {wall:7.1f}")
-        print(f"{'':<11} failed solves by d_min - r_f (m): " + ", ".join(f"{k}: {v}" for k, v in row["failed_by_margin_m"].items()))
+        print(f"{'':<11} failed solves by d_min - r_f (m): " + ", ".join(f"{k}: {v}" for k, v in row["failed_by_margin_m"].items())
+              + "; quantiles 5/25/50/75/95: " + " / ".join("-" if v is None else f"{v:.2e}" for v in row["failed_margin_quantiles_m"].values()))
     print(json.dumps(figures))
     return 0
 
