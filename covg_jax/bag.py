@@ -471,7 +471,7 @@ def read_bag(path: str | Path, topics: dict | None = None, required=INPUTS) -> B
             i = int(np.argmax(d <= 0)) + 1
             kind = "duplicate" if d[i - 1] == 0 else "unsorted"
             raise BagError(f"bag {path}: {topic}: {kind} stamps at message {i} ({tt[i] * 1e-9:.9f} s after {tt[i - 1] * 1e-9:.9f} s)")
-        if np.any(d > MAX_GAP_S * 1e9):  # replay ticks through the whole span: refuse one of years
+        if role in INPUTS and np.any(d > MAX_GAP_S * 1e9):  # replay ticks through the inputs' span: refuse one of years
             i = int(np.argmax(d > MAX_GAP_S * 1e9)) + 1
             raise BagError(f"bag {path}: {topic}: a gap of {d[i - 1] * 1e-9:.3g} s before message {i} "
                            f"(more than {MAX_GAP_S:g} s: a damaged stamp)")

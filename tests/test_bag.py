@@ -153,6 +153,8 @@ def test_bad_bags_give_one_line_errors(recorded, tmp_path, capsys):
     # a flipped high byte of a stamp: a gap of years (replay would tick through all of it) ...
     gap = _rewrite(src, tmp_path / "gap", lambda tp, i, t: (tp, t + 10**17 if tp == "/odom" and i == STEPS - 1 else t))
     assert f"/odom: a gap of 1e+08 s before message {STEPS - 1}" in _error(gap, capsys)
+    quiet = _rewrite(src, tmp_path / "quiet", lambda tp, i, t: (tp, t + 10**13 if tp == "/covg/status" and i == STEPS - 1 else t))
+    assert bag.read_bag(quiet).truncated is None  # an output topic silent for 2.8 h is not damage
     empty = tmp_path / "empty"
     empty.mkdir()
     assert "no .mcap file" in _error(empty, capsys)
