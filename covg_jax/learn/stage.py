@@ -1,7 +1,7 @@
 """The training-stage protocol: what the run loop (learn/train.py) needs of a stage.
 
-A stage is one file that builds a :class:`Stage` (learn/stage_critic.py, learn/stage_rbf.py) and
-is listed in learn/stages.py; the loop, the start buffers, validation, checkpoints (and their
+A stage is one file that builds a :class:`Stage` (learn/stage_critic.py, learn/stage_rbf.py,
+learn/stage_context.py) and is listed in learn/stages.py; the loop, the start buffers, validation, checkpoints (and their
 resume), the history and the curves are shared, so a new training signal touches no existing
 stage. Its learner state is a pytree dict with at least ``step`` (int32 updates done), ``key``
 (the PRNG key of the next update) and ``params`` (the controller's ``ControllerParams`` in the
@@ -12,6 +12,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+
+def grad_norm(tree) -> jax.Array:
+    """The global 2-norm of a gradient pytree, for every stage's ``grad_norm`` metric (optax's own
+    helper is deprecated under a different name in each of its recent versions)."""
+    return jnp.sqrt(sum(jnp.sum(jnp.square(a)) for a in jax.tree_util.tree_leaves(tree)))
 
 
 @dataclass(frozen=True)

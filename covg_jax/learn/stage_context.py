@@ -26,7 +26,7 @@ from covg_jax.control import context
 from covg_jax.learn.objectives import objective
 from covg_jax.learn.rollout import run_windows, sample_slots, with_critic
 from covg_jax.learn.settings import TrainConfig
-from covg_jax.learn.stage import Stage
+from covg_jax.learn.stage import Stage, grad_norm
 
 
 def mask(tc: TrainConfig, ctx: context.ContextParams) -> context.ContextParams:
@@ -45,11 +45,6 @@ def mask(tc: TrainConfig, ctx: context.ContextParams) -> context.ContextParams:
     dt = ctx.bias.dtype
     return ctx.replace(centres=jnp.zeros_like(ctx.centres), log_widths=jnp.zeros_like(ctx.log_widths),
                        bias=jnp.asarray(bias, dt), linear=jnp.asarray(linear, dt), weights=jnp.asarray(weights, dt))
-
-
-def _norm(tree) -> jax.Array:
-    """The global 2-norm of a pytree (optax's own is deprecated under two names across versions)."""
-    return jnp.sqrt(sum(jnp.sum(jnp.square(a)) for a in jax.tree_util.tree_leaves(tree)))
 
 
 def context_optimizer(tc: TrainConfig):
@@ -83,7 +78,7 @@ def update_fn(cfg: Config, tc: TrainConfig):
         ctx = optax.apply_updates(params.context, upd)
         o = context.outputs(ctx, jnp.ones(len(context.FEATURES), ctx.bias.dtype))  # the logits at c = 1 (a clean plant, every margin full)
         new = {"step": state["step"] + 1, "key": key, "params": params.replace(context=ctx), "opt_state": opt_state}
-        metrics = {"loss": loss, "grad_norm": jnp.where(finite, _norm(g), 0.0), "skipped": ~finite,
+        metrics = {"loss": loss, "grad_norm": jnp.where(finite, grad_norm(g), 0.0), "skipped": ~finite,
                    "track": terms[0], "clearance": terms[1], "fov": terms[2], "effort": terms[3],
                    **{f"logit_{n}_at_1": o[i] for i, n in enumerate(context.SCHEDULES) if n in tc.context.schedules}}
         return new, metrics

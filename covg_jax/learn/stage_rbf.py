@@ -20,7 +20,7 @@ from covg_jax.control import adp
 from covg_jax.learn.objectives import objective
 from covg_jax.learn.rollout import run_windows, sample_slots, with_critic
 from covg_jax.learn.settings import TrainConfig
-from covg_jax.learn.stage import Stage
+from covg_jax.learn.stage import Stage, grad_norm
 
 CENTRES_BOX = (-0.5, 1.5)  # the margins' normalised range, and a little beyond
 LOG_WIDTHS_BOX = (-4.0, 1.0)
@@ -72,7 +72,7 @@ def update_fn(cfg: Config, tc: TrainConfig):
         upd, opt_state = opt.update(g, state["opt_state"], params.rbf)
         finite = opt_state.last_finite
         learned = jax.tree_util.tree_map(lambda a, group: jnp.zeros_like(a) if group == "frozen" else a, g, lab)
-        gnorm = jnp.where(finite, optax.global_norm(learned), 0.0)
+        gnorm = jnp.where(finite, grad_norm(learned), 0.0)
         rbf = project(optax.apply_updates(params.rbf, upd))
         new = {"step": state["step"] + 1, "key": key, "params": params.replace(rbf=rbf), "opt_state": opt_state}
         metrics = {"loss": loss, "grad_norm": gnorm, "skipped": ~finite, "track": terms[0], "clearance": terms[1], "fov": terms[2], "effort": terms[3]}
