@@ -49,7 +49,7 @@ TYPES = {
 }
 INPUTS = ("features", "scan", "joints", "odom")
 MARKER_PERIOD_S = 1.0  # the scene's markers are re-sent this often (a viewer seeking mid-bag shows them)
-MAX_GAP_S = 600.0  # a longer silence between two messages of one topic is a damaged stamp, not a recording
+MAX_GAP_S = 600.0  # a longer silence between two messages of an input topic is a damaged stamp, not a recording
 
 
 class BagError(ValueError):

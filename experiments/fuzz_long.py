@@ -2,7 +2,7 @@
 
     PYTHONPATH=. python experiments/fuzz_long.py [--examples 1000] [--only config|bundle|online|bag] [--seed S]
 
-Runs ``pytest`` on the fuzz tests of FILES (config, bundle, and the OnlineController.step fuzz) with ``HYPOTHESIS_PROFILE=long``
+Runs ``pytest`` on the fuzz tests of FILES (config, bundle, the OnlineController.step fuzz, and the bag fuzz) with ``HYPOTHESIS_PROFILE=long``
 and ``FUZZ_EXAMPLES=<examples>`` (examples per property test; the default run uses the "ci" profile),
 with hypothesis statistics on, and sums the examples hypothesis ran per file. The pytest output
 (the falsifying example of any failure included) goes to stdout; the last line is one JSON object

@@ -35,7 +35,6 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", type=int, default=128)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--chunk", type=int, default=32)
     ap.add_argument("--backends", default="active_set,ipm")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     ap.add_argument("--dtype", default="float64", choices=("float32", "float64"))
@@ -64,47 +63,35 @@ def main(argv=None) -> int:
           + f" {'fail inside r_f':>16} {'wall s':>7}")
     for backend in args.backends.split(","):
         cfg = replace(controllers.configure(base, "mpc_hc"), **{"controller.qp.backend": backend})
-        params = ctl.init_params(cfg, dtype)
-        run = jax.jit(jax.vmap(lambda sc, k: sim.rollout(cfg, params, sc, k)))
-        counts = np.zeros(4, np.int64)
-        solves = failed = inside = 0
-        bins = np.zeros(len(MARGIN_BINS_M) + 1, np.int64)
-        margins = []
-        success = stall = 0
-        t0 = time.perf_counter()
-        for a in range(0, args.scenes, args.chunk):
-            sl = slice(a, min(a + args.chunk, args.scenes))
-            sc = jax.tree_util.tree_map(lambda x: x[sl], scenes)
-            traj, m = run(sc, keys[sl])
-            v = valid[sl]
-            act = np.asarray(traj.active, bool) & v[:, None]
+        steps = []  # per chunk: (qp status, failed, d_min - r_f) of the active steps of valid scenes
+
+        def on_chunk(start, m, trajectories):
+            traj = trajectories(np.arange(len(m.success)))  # the sweep's own episodes (run_batch)
             info = traj.info
-            status = np.asarray(info.qp_status)
+            act = np.asarray(traj.active, bool) & np.asarray(m.valid, bool)[:, None]
             fail = (np.asarray(info.flags) & ctl.FLAG_QP_FAILED) > 0
-            # the margin to r_f of the nearest hit at the step (the guidance's d_min - r_f); < 0: the
-            # base is already inside a hard row's keep-out disc, which no plan can leave in one step
+            # the margin to r_f of the nearest constrained hit (info.d_min); < 0: the base is already
+            # inside a hard row's keep-out disc
             margin = np.asarray(info.d_min) - cfg.robot.safety_radius
-            for s in range(4):
-                counts[s] += int(np.sum(act & fail & (status == s)))
-            solves += int(act.sum())
-            failed += int(np.sum(act & fail))
-            inside += int(np.sum(act & fail & (margin < 0)))
-            margins.append(margin[act & fail])
-            bins += np.bincount(np.digitize(margin[act & fail], MARGIN_BINS_M), minlength=len(bins))
-            success += int(np.sum(np.asarray(m.success)[v]))
-            stall += int(np.sum(np.asarray(m.stall)[v]))
+            steps.append((np.asarray(info.qp_status)[act], fail[act], margin[act]))
+
+        t0 = time.perf_counter()
+        m = sim.run_batch(cfg, ctl.init_params(cfg, dtype), scenes, keys, on_chunk=on_chunk)
         wall = time.perf_counter() - t0
+        status, fail, margin = (np.concatenate(a) for a in zip(*steps))
+        counts = np.bincount(status[fail], minlength=len(STATUS))
+        bins = np.bincount(np.digitize(margin[fail], MARGIN_BINS_M), minlength=len(MARGIN_BINS_M) + 1)
         n = max(int(valid.sum()), 1)
-        row = {"success_rate": success / n, "stall_rate": stall / n, "solves": solves, "failed": failed,
-               "failure_rate": failed / max(solves, 1), "failed_inside_r_f": inside, "wall_s": round(wall, 1)}
+        row = {"success_rate": int(np.sum(np.asarray(m.success)[valid])) / n, "stall_rate": int(np.sum(np.asarray(m.stall)[valid])) / n,
+               "solves": int(status.size), "failed": int(fail.sum()), "failure_rate": float(fail.sum()) / max(status.size, 1),
+               "failed_inside_r_f": int(bins[0]), "wall_s": round(wall, 1)}
         row.update({f"failed_{s}": int(c) for s, c in zip(STATUS, counts)})
-        mf = np.concatenate(margins) if margins else np.zeros(0)
-        row["failed_margin_quantiles_m"] = {f"q{q}": float(np.percentile(mf, q)) if mf.size else None for q in (5, 25, 50, 75, 95)}
+        row["failed_margin_quantiles_m"] = {f"q{q}": float(np.percentile(margin[fail], q)) if fail.any() else None for q in (5, 25, 50, 75, 95)}
         row["failed_by_margin_m"] = {"<0": int(bins[0]), "0-0.05": int(bins[1]), "0.05-0.2": int(bins[2]), ">=0.2": int(bins[3])}
         figures[backend] = row
-        print(f"{backend:<11} {100 * row['success_rate']:7.1f}% {100 * row['stall_rate']:6.1f}% {solves:7d} "
+        print(f"{backend:<11} {100 * row['success_rate']:7.1f}% {100 * row['stall_rate']:6.1f}% {row['solves']:7d} "
               f"{100 * row['failure_rate']:7.2f}% " + " ".join(f"{int(c):10d}" for c in counts)
-              + f" {inside:16d} {wall:7.1f}")
+              + f" {row['failed_inside_r_f']:16d} {wall:7.1f}")
         print(f"{'':<11} failed solves by d_min - r_f (m): " + ", ".join(f"{k}: {v}" for k, v in row["failed_by_margin_m"].items())
               + "; quantiles 5/25/50/75/95: " + " / ".join("-" if v is None else f"{v:.2e}" for v in row["failed_margin_quantiles_m"].values()))
     print(json.dumps(figures))
