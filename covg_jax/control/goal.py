@@ -28,7 +28,7 @@ from flax import struct
 from jax import Array
 
 from covg_jax.model import camera, kinematics as kin
-from covg_jax.model.numerics import solve_spd
+from covg_jax.model.numerics import safe_norm, solve_spd
 
 
 @struct.dataclass
@@ -176,9 +176,7 @@ def gauss_newton(q: Array, x: Array, s: Array, visible: Array, K: camera.Intrins
         # trust region: at most 1 m and 0.3 rad per iteration
         # |dq_xy| with a finite derivative at dq = 0 (a converged iterate: linalg.norm's is 0/0, a
         # NaN through every later step of a differentiated window); the same value
-        n2 = jnp.sum(dq[:2] * dq[:2])
-        nxy = jnp.where(n2 > 0, jnp.sqrt(jnp.where(n2 > 0, n2, 1.0)), 0.0)
-        scale = jnp.minimum(1.0, 1.0 / jnp.maximum(nxy, 1e-9))
+        scale = jnp.minimum(1.0, 1.0 / jnp.maximum(safe_norm(dq[:2]), 1e-9))
         # the larger of the two angle steps, as an elementwise maximum (reduce_max's derivative
         # divides by the number of ties); the same value
         dang = jnp.maximum(jnp.abs(dq[2]), jnp.abs(dq[3]))
